@@ -1,0 +1,214 @@
+"""Encode and decode platoon frames by DBC message and signal name.
+
+Pure (no I/O except :meth:`Codec.load`), shared by every node and by the
+in-process twin.  Physical values are saturated to each signal's DBC
+[minimum, maximum] before encoding, as a real ECU saturates its outputs.
+Protected messages (DBC attribute ``E2EProfile`` = "P02") carry an AUTOSAR E2E
+profile 2 CRC in byte 0 and a 4-bit alive counter (signal ``Counter``, low
+nibble of byte 1); the CRC is computed by ``cantools.autosar`` with the
+message's ``E2EDataID`` attribute.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping
+
+import can
+import cantools
+from cantools.autosar import apply_profile2_crc, check_profile2_crc
+from cantools.database.can import Database, Message
+from cantools.database.conversion import LinearConversion
+
+E2E_PROFILE = "P02"
+COUNTER = "Counter"
+CRC = "CRC"
+
+
+class CodecError(ValueError):
+    """A frame or value the DBC cannot represent (wrong length, NaN, ...)."""
+
+
+class UnknownMessage(KeyError):
+    """A frame ID or message name that is not in the DBC."""
+
+
+class E2EError(CodecError):
+    """Misuse of end-to-end protection (e.g. no counter for a protected message)."""
+
+
+@dataclass(frozen=True)
+class Decoded:
+    name: str
+    signals: dict[str, float | int | str]
+    counter: int | None  # the Counter signal, None if the message has none
+    e2e_ok: bool | None  # None = message not E2E protected
+
+
+def _attribute(message: Message, name: str):
+    """A message's DBC attribute value, else the definition's default, else None."""
+    dbc = message.dbc
+    if dbc is None:
+        return None
+    attr = dbc.attributes.get(name)
+    if attr is not None:
+        definition, value = attr.definition, attr.value
+    else:
+        definition = dbc.attribute_definitions.get(name)
+        if definition is None:
+            return None
+        value = definition.default_value
+    if definition.type_name == "ENUM" and isinstance(value, int):
+        return definition.choices[value]  # DBC stores enum attributes as the choice index
+    return value
+
+
+class Codec:
+    def __init__(self, db: Database) -> None:
+        self.db = db
+        self._by_name: dict[str, Message] = {m.name: m for m in db.messages}
+        self._by_id: dict[int, Message] = {m.frame_id: m for m in db.messages if not m.is_extended_frame}
+        self._data_ids: dict[str, int | None] = {}
+        for m in db.messages:
+            if _attribute(m, "E2EProfile") == E2E_PROFILE:
+                names = {s.name for s in m.signals}
+                if m.length < 2 or CRC not in names or COUNTER not in names:
+                    raise CodecError(f"{m.name}: E2E protected but lacks CRC/Counter or is shorter than 2 bytes")
+                self._data_ids[m.name] = int(_attribute(m, "E2EDataID"))
+            else:
+                self._data_ids[m.name] = None
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Codec":
+        path = Path(path)
+        try:
+            db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+        except FileNotFoundError:
+            raise CodecError(f"DBC file not found: {path}") from None
+        except Exception as exc:  # cantools raises several parse/consistency error types
+            detail = " ".join(str(exc).split())[:200]
+            raise CodecError(f"cannot load DBC file {path}: {type(exc).__name__}: {detail}") from None
+        return cls(db)
+
+    # ---- look-ups -------------------------------------------------------
+
+    def message(self, name: str) -> Message:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise UnknownMessage(f"no message {name!r} in the DBC") from None
+
+    def e2e_data_id(self, name: str) -> int | None:
+        self.message(name)
+        return self._data_ids[name]
+
+    @property
+    def followers(self) -> int:
+        """Number of followers the DBC supports (count of ECU_AccelCmd_i messages)."""
+        return sum(1 for name in self._by_name if name.startswith("ECU_AccelCmd_"))
+
+    # ---- encode ---------------------------------------------------------
+
+    def encode_payload(self, name: str, values: Mapping[str, float], counter: int | None = None) -> bytes:
+        """The frame's data bytes; see :meth:`encode`."""
+        message = self.message(name)
+        data_id = self._data_ids[name]
+        if data_id is not None and counter is None:
+            raise E2EError(f"{name} is E2E protected: pass counter=")
+        data: dict[str, float | int | str] = {}
+        for sig in message.signals:
+            if sig.name == CRC and data_id is not None:
+                data[CRC] = 0  # filled in by the E2E protection below
+            elif sig.name == COUNTER and counter is not None:
+                data[COUNTER] = int(counter) % 16
+            elif sig.name in values:
+                data[sig.name] = _saturate(values[sig.name], sig.minimum, sig.maximum, name, sig.name)
+            else:
+                raise CodecError(f"{name}: missing signal {sig.name!r}")
+        unknown = set(values) - set(data) - {CRC, COUNTER}
+        if unknown:
+            raise CodecError(f"{name}: unknown signal(s) {sorted(unknown)}")
+        payload = message.encode(data, scaling=True, strict=True)
+        if data_id is not None:
+            payload = bytes(apply_profile2_crc(payload, data_id))
+        return payload
+
+    def encode(self, name: str, values: Mapping[str, float], counter: int | None = None) -> can.Message:
+        """A python-can frame for message ``name``.
+
+        ``values`` maps signal names to physical values (numbers, or choice
+        names for signals with a value table); each is saturated to the
+        signal's [minimum, maximum].  For E2E protected messages ``counter``
+        is required (Counter = counter % 16) and the CRC is computed here;
+        for other messages with a Counter signal, ``counter`` is optional.
+        """
+        message = self.message(name)
+        return can.Message(arbitration_id=message.frame_id, is_extended_id=False,
+                           data=self.encode_payload(name, values, counter), dlc=message.length)
+
+    # ---- decode ---------------------------------------------------------
+
+    def decode(self, msg: can.Message, decode_choices: bool = False) -> Decoded:
+        """Decode a received frame; ``e2e_ok`` is the profile 2 CRC check result."""
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            raise UnknownMessage(f"not a DBC frame: {msg}")
+        message = self._by_id.get(msg.arbitration_id)
+        if message is None:
+            raise UnknownMessage(f"unknown frame ID 0x{msg.arbitration_id:03X}")
+        data = bytes(msg.data)
+        if len(data) != message.length:
+            raise CodecError(f"{message.name}: expected {message.length} data bytes, got {len(data)}")
+        raw = message.decode(data, decode_choices=decode_choices, scaling=True)
+        signals = {k: (str(v) if not isinstance(v, (int, float)) else v) for k, v in raw.items()}
+        data_id = self._data_ids[message.name]
+        e2e_ok = None if data_id is None else bool(check_profile2_crc(data, data_id))
+        counter = signals.get(COUNTER)
+        return Decoded(message.name, signals, None if counter is None else int(counter), e2e_ok)
+
+    # ---- quantisation ---------------------------------------------------
+
+    def quantizer(self, name: str, signal: str) -> Callable[[float], float]:
+        """``q(v)`` = the value a receiver decodes after ``encode`` with ``v``.
+
+        Saturates to the signal's range, then applies that signal's own
+        cantools conversion (scaled -> raw -> scaled), so the twin sees
+        exactly the bus quantisation without building frames.
+        """
+        sig = self.message(name).get_signal_by_name(signal)
+        lo = -math.inf if sig.minimum is None else sig.minimum
+        hi = math.inf if sig.maximum is None else sig.maximum
+        conv = sig.conversion
+        if type(conv) is LinearConversion and not conv.is_float:
+            # cantools' LinearConversion arithmetic, inlined: this is the twin's hot path.
+            scale, offset = conv.scale, conv.offset
+
+            def q(value: float) -> float:
+                if value != value:
+                    raise CodecError(f"{name}.{signal}: NaN cannot be encoded")
+                value = lo if value < lo else hi if value > hi else value
+                return round((value - offset) / scale) * scale + offset
+
+            return q
+        to_raw, to_scaled = conv.numeric_scaled_to_raw, conv.raw_to_scaled
+
+        def q(value: float) -> float:
+            if value != value:
+                raise CodecError(f"{name}.{signal}: NaN cannot be encoded")
+            value = lo if value < lo else hi if value > hi else value
+            return to_scaled(to_raw(value), False)
+
+        return q
+
+
+def _saturate(value, lo, hi, message: str, signal: str):
+    if isinstance(value, str):
+        return value  # a choice name; cantools validates it
+    if value != value:
+        raise CodecError(f"{message}.{signal}: NaN cannot be encoded")
+    if lo is not None and value < lo:
+        return lo
+    if hi is not None and value > hi:
+        return hi
+    return value

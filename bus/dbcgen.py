@@ -1,0 +1,245 @@
+"""Generate the platoon DBC (``dbc/platoon.dbc``) with cantools' database API.
+
+The per-vehicle messages are built as cantools ``Message``/``Signal``/``Node``
+objects and written with ``cantools.database.dump_file``; no DBC text is
+written by hand.  Vehicle 0 is the leader (replayed by the plant), followers
+are 1..N.  All frames are standard 11-bit, little-endian (Intel), cycle 100 ms.
+
+ID plan (lower ID = higher priority on CAN arbitration)::
+
+    0x010 SIM_Sync, 0x011 CHAN_Done          sync
+    0x100+i ECU_AccelCmd_i                   commands
+    0x200+i PLANT_Radar_i, 0x280+i PLANT_Ego_i   sensors
+    0x400+j V2V_BSM_j, 0x480+2*dst+(dst-src-1) V2V_Rx_src_dst   V2V
+    0x600+i ECU_Status_i                     status
+
+End-to-end protection (AUTOSAR E2E profile 2 as ``cantools.autosar`` computes
+it): CRC in byte 0, 4-bit alive counter in the low nibble of byte 1.  Each
+protected message carries the custom attributes ``E2EProfile`` = "P02" and
+``E2EDataID`` (8-bit data ID): ECU_AccelCmd_i -> i, V2V_BSM_j -> 0x80 + j,
+V2V_Rx_src_dst -> the data ID of V2V_BSM_src (the channel forwards the BSM
+payload unchanged, so the CRC is end-to-end from sender ECU to receiver ECU).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import OrderedDict
+from pathlib import Path
+from typing import Sequence
+
+import cantools
+from cantools.database.can import Database, Message, Node, Signal
+from cantools.database.can.bus import Bus
+from cantools.database.can.formats.dbc import DbcSpecifics
+from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
+from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
+from cantools.database.conversion import BaseConversion
+
+MAX_FOLLOWERS = 63
+DEFAULT_FOLLOWERS = 32
+DEFAULT_OUTPUT = "dbc/platoon.dbc"
+CYCLE_TIME_MS = 100
+BAUDRATE = 500_000
+
+# ID bases (see the module docstring).
+ID_SIM_SYNC = 0x010
+ID_CHAN_DONE = 0x011
+ID_ACCEL_CMD = 0x100
+ID_RADAR = 0x200
+ID_EGO = 0x280
+ID_V2V_BSM = 0x400
+ID_V2V_RX = 0x480
+ID_STATUS = 0x600
+
+E2E_PROFILE = "P02"
+E2E_ID_V2V_BASE = 0x80
+
+MODE_CHOICES = {0: "CACC1", 1: "CACC2", 2: "CACC3", 3: "ACC", 7: "FAULT"}
+
+# Vector's standard GenMsgSendType enumeration.
+SEND_TYPES = [
+    "Cyclic", "Spontaneous", "CyclicIfActive", "SpontaneousWithDelay",
+    "CyclicAndSpontaneous", "CyclicAndSpontaneousWithDelay",
+    "SpontaneousWithRepetition", "CyclicIfActiveAndSpontaneousWD",
+    "CyclicIfActiveFast", "CyclicWithRepeatOnDemand", "none",
+]
+
+# Attribute definitions, in the order they appear in the file.
+DEF_DBNAME = DbcAttributeDefinition("DBName", default_value="", type_name="STRING")
+DEF_BUSTYPE = DbcAttributeDefinition("BusType", default_value="CAN", type_name="STRING")
+DEF_CYCLE = DbcAttributeDefinition(
+    "GenMsgCycleTime", default_value=0, kind="BO_", type_name="INT", minimum=0, maximum=65535)
+DEF_SEND_TYPE = DbcAttributeDefinition(
+    "GenMsgSendType", default_value="Cyclic", kind="BO_", type_name="ENUM", choices=SEND_TYPES)
+DEF_E2E_PROFILE = DbcAttributeDefinition(
+    "E2EProfile", default_value="None", kind="BO_", type_name="ENUM", choices=["None", E2E_PROFILE])
+DEF_E2E_DATA_ID = DbcAttributeDefinition(
+    "E2EDataID", default_value=0, kind="BO_", type_name="INT", minimum=0, maximum=255)
+
+
+def ecu(i: int) -> str:
+    return f"ECU_{i}"
+
+
+def _sig(name: str, start: int, length: int, *, signed: bool = False, scale: float = 1,
+         unit: str | None = None, receivers: Sequence[str], comment: str | None = None,
+         choices: dict[int, str] | None = None) -> Signal:
+    """An Intel signal whose [minimum, maximum] is the full raw range, scaled."""
+    lo_raw, hi_raw = (-(1 << (length - 1)), (1 << (length - 1)) - 1) if signed else (0, (1 << length) - 1)
+    if scale == 1:
+        scale, lo, hi = 1, lo_raw, hi_raw
+    else:
+        # round() so that e.g. -32768 * 0.001 is written as -32.768, not -32.768000000000001
+        lo, hi = round(lo_raw * scale, 9), round(hi_raw * scale, 9)
+    return Signal(
+        name=name, start=start, length=length, byte_order="little_endian", is_signed=signed,
+        conversion=BaseConversion.factory(scale=scale, offset=0, choices=choices),
+        minimum=lo, maximum=hi, unit=unit, receivers=list(receivers), comment=comment,
+    )
+
+
+def _e2e_header(receivers: Sequence[str]) -> list[Signal]:
+    return [
+        _sig("CRC", 0, 8, receivers=receivers,
+             comment="AUTOSAR E2E profile 2 CRC-8 (0x2F) over bytes 1.. and the E2EDataID"),
+        _sig("Counter", 8, 4, receivers=receivers, comment="E2E alive counter, step modulo 16"),
+    ]
+
+
+def _v2v_signals(receivers: Sequence[str]) -> list[Signal]:
+    return _e2e_header(receivers) + [
+        _sig("Position", 16, 32, signed=True, scale=0.01, unit="m", receivers=receivers,
+             comment="Sender's longitudinal position"),
+        _sig("Accel", 48, 16, signed=True, scale=0.001, unit="m/s^2", receivers=receivers,
+             comment="Sender's acceleration command u(k)"),
+    ]
+
+
+def _message(frame_id: int, name: str, length: int, sender: str, signals: list[Signal],
+             comment: str, *, send_type: str = "Cyclic", e2e_data_id: int | None = None) -> Message:
+    attributes: OrderedDict = OrderedDict()
+    attributes["GenMsgCycleTime"] = DbcAttribute(CYCLE_TIME_MS, DEF_CYCLE)
+    attributes["GenMsgSendType"] = DbcAttribute(SEND_TYPES.index(send_type), DEF_SEND_TYPE)
+    if e2e_data_id is not None:
+        attributes["E2EProfile"] = DbcAttribute(DEF_E2E_PROFILE.choices.index(E2E_PROFILE), DEF_E2E_PROFILE)
+        attributes["E2EDataID"] = DbcAttribute(e2e_data_id, DEF_E2E_DATA_ID)
+    return Message(
+        frame_id=frame_id, name=name, length=length, signals=signals, comment=comment,
+        senders=[sender], send_type=send_type, cycle_time=CYCLE_TIME_MS,
+        dbc_specifics=DbcSpecifics(attributes=attributes), is_extended_frame=False, strict=True,
+    )
+
+
+def v2v_rx_id(src: int, dst: int) -> int:
+    """Frame ID of the channel's forward of V2V_BSM_src to ECU_dst (src = dst-1 or dst-2)."""
+    return ID_V2V_RX + 2 * dst + (dst - src - 1)
+
+
+def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
+    """The platoon database for ``followers`` followers (1..63) plus the leader."""
+    if not 1 <= followers <= MAX_FOLLOWERS:
+        raise ValueError(f"followers must be in 1..{MAX_FOLLOWERS}, got {followers}")
+    n = followers
+    ecus = [ecu(i) for i in range(1, n + 1)]
+
+    messages = [
+        _message(ID_SIM_SYNC, "SIM_Sync", 4, "PLANT",
+                 [_sig("Step", 0, 32, receivers=["CHANNEL", *ecus], comment="Step index k")],
+                 "Step clock: the plant's sensor frames for step k are complete"),
+        _message(ID_CHAN_DONE, "CHAN_Done", 6, "CHANNEL", [
+            _sig("Step", 0, 32, receivers=["PLANT"], comment="Step index k"),
+            _sig("Delivered", 32, 8, receivers=["PLANT"], comment="V2V_Rx frames sent in step k"),
+            _sig("Dropped", 40, 8, receivers=["PLANT"], comment="V2V links dropped in step k"),
+        ], "Channel emulator finished step k"),
+    ]
+    for i in range(1, n + 1):
+        messages.append(_message(
+            ID_ACCEL_CMD + i, f"ECU_AccelCmd_{i}", 4, ecu(i), _e2e_header(["PLANT"]) + [
+                _sig("AccelCmd", 16, 16, signed=True, scale=0.001, unit="m/s^2", receivers=["PLANT"],
+                     comment="Acceleration command u_i(k)"),
+            ], f"Acceleration command of follower {i}", e2e_data_id=i))
+    for i in range(1, n + 1):
+        messages.append(_message(ID_RADAR + i, f"PLANT_Radar_{i}", 5, "PLANT", [
+            _sig("Range", 0, 16, scale=0.01, unit="m", receivers=[ecu(i)],
+                 comment=f"Bumper-to-bumper gap to vehicle {i - 1}"),
+            _sig("RangeRate", 16, 16, signed=True, scale=0.01, unit="m/s", receivers=[ecu(i)],
+                 comment=f"Speed of vehicle {i - 1} minus own speed"),
+            _sig("Valid", 32, 1, receivers=[ecu(i)], comment="1 = target tracked"),
+        ], f"Radar of follower {i}"))
+    for i in range(1, n + 1):
+        messages.append(_message(ID_EGO + i, f"PLANT_Ego_{i}", 8, "PLANT", [
+            _sig("Position", 0, 32, signed=True, scale=0.01, unit="m", receivers=[ecu(i)]),
+            _sig("Speed", 32, 16, scale=0.01, unit="m/s", receivers=[ecu(i)]),
+            _sig("Accel", 48, 16, signed=True, scale=0.001, unit="m/s^2", receivers=[ecu(i)]),
+        ], f"Ego motion of follower {i}"))
+    for j in range(0, n + 1):
+        sender = "PLANT" if j == 0 else ecu(j)
+        messages.append(_message(
+            ID_V2V_BSM + j, f"V2V_BSM_{j}", 8, sender, _v2v_signals(["CHANNEL"]),
+            f"Basic safety message of vehicle {j}" + (" (leader, sent by the plant)" if j == 0 else ""),
+            e2e_data_id=E2E_ID_V2V_BASE + j))
+    for dst in range(1, n + 1):
+        for src in (dst - 1, dst - 2):
+            if src < 0:
+                continue
+            messages.append(_message(
+                v2v_rx_id(src, dst), f"V2V_Rx_{src}_{dst}", 8, "CHANNEL", _v2v_signals([ecu(dst)]),
+                f"V2V_BSM_{src} delivered to vehicle {dst}; payload forwarded unchanged",
+                send_type="CyclicIfActive", e2e_data_id=E2E_ID_V2V_BASE + src))
+    for i in range(1, n + 1):
+        messages.append(_message(ID_STATUS + i, f"ECU_Status_{i}", 7, ecu(i), [
+            _sig("Mode", 0, 3, receivers=["PLANT"], choices=MODE_CHOICES, comment="Active controller"),
+            _sig("Alpha", 3, 1, receivers=["PLANT"], comment="Fresh valid V2V frame from i-1"),
+            _sig("Beta", 4, 1, receivers=["PLANT"], comment="Fresh valid V2V frame from i-2"),
+            _sig("Counter", 8, 4, receivers=["PLANT"], comment="Alive counter, step modulo 16"),
+            _sig("SpacingError", 16, 16, signed=True, scale=0.01, unit="m", receivers=["PLANT"]),
+            _sig("RejectedFrames", 32, 8, receivers=["PLANT"],
+                 comment="Frames rejected by counter/CRC/freshness in this step (saturating)"),
+            _sig("Step", 40, 16, receivers=["PLANT"], comment="Low 16 bits of the step index"),
+        ], f"Status of follower {i}"))
+
+    nodes = [
+        Node("PLANT", comment="Vehicle dynamics, NGSIM leader replay, sensors, step clock"),
+        Node("CHANNEL", comment="V2V channel emulator (drop / deliver)"),
+        *[Node(ecu(i), comment=f"CACC-DIFT controller of follower {i}") for i in range(1, n + 1)],
+    ]
+    definitions: OrderedDict = OrderedDict(
+        (d.name, d) for d in (DEF_DBNAME, DEF_BUSTYPE, DEF_CYCLE, DEF_SEND_TYPE, DEF_E2E_PROFILE, DEF_E2E_DATA_ID))
+    db_attributes: OrderedDict = OrderedDict([
+        ("DBName", DbcAttribute("platoon", DEF_DBNAME)),
+        ("BusType", DbcAttribute("CAN", DEF_BUSTYPE)),
+    ])
+    bus = Bus("platoon", baudrate=BAUDRATE,
+              comment=f"ecu-sim CACC platoon: leader + {n} followers, generated by bus/dbcgen.py")
+    return Database(
+        messages=messages, nodes=nodes, buses=[bus], version="",
+        dbc_specifics=DbcSpecifics(attributes=db_attributes, attribute_definitions=definitions),
+        strict=True,
+    )
+
+
+def write_dbc(path: str | Path, followers: int = DEFAULT_FOLLOWERS) -> Path:
+    """Write the database for ``followers`` to ``path`` (deterministic text)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cantools.database.dump_file(build_database(followers), str(path), database_format="dbc")
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="ecu-sim dbc", description="Generate the platoon DBC file.")
+    parser.add_argument("--followers", type=int, default=DEFAULT_FOLLOWERS,
+                        help=f"number of followers, 1..{MAX_FOLLOWERS} (default {DEFAULT_FOLLOWERS})")
+    parser.add_argument("--output", default=DEFAULT_OUTPUT, help=f"output path (default {DEFAULT_OUTPUT})")
+    args = parser.parse_args(argv)
+    if not 1 <= args.followers <= MAX_FOLLOWERS:
+        parser.error(f"--followers must be in 1..{MAX_FOLLOWERS}")
+    path = write_dbc(args.output, args.followers)
+    db = build_database(args.followers)
+    print(f"wrote {path}: {len(db.messages)} messages, {len(db.nodes)} nodes ({args.followers} followers)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

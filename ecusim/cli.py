@@ -1,0 +1,145 @@
+"""The `ecu-sim` command line."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+from ecusim.scenario import Scenario, ScenarioError, load_scenario
+
+log = logging.getLogger("ecusim")
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _run_folder(sc: Scenario, out: str | None) -> Path:
+    if out:
+        return Path(out)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = sc.output_dir / f"{sc.name}-{stamp}"
+    folder, n = base, 1
+    while folder.exists():
+        n += 1
+        folder = base.with_name(f"{base.name}-{n}")
+    return folder
+
+
+def _codec(sc: Scenario):
+    from bus.codec import Codec
+
+    codec = Codec.load(sc.dbc)
+    if f"ECU_AccelCmd_{sc.platoon.followers}" not in {m.name for m in codec.db.messages}:
+        raise ScenarioError(f"platoon.followers: {sc.platoon.followers} followers, but {sc.dbc} "
+                            f"defines fewer (regenerate it with `ecu-sim dbc --followers N`)")
+    return codec
+
+
+def _headline(s: dict) -> str:
+    last = s["vehicles"][-1]
+    worst_gap = min(v["min_gap_m"] for v in s["vehicles"])
+    return (f"{s['steps']} steps ({s['sim_time_s']:.1f} s simulated) in {s['wall_time_s']:.2f} s wall, "
+            f"{s['real_time_factor']:.0f}x real time; last follower: spacing error max "
+            f"{last['spacing_error_max_abs_m']:.2f} m, std {last['spacing_error_std_m']:.3f} m; "
+            f"min gap {worst_gap:.2f} m; collisions {s['collisions']}")
+
+
+def cmd_twin(args: argparse.Namespace, note: str | None = None) -> int:
+    from ecusim.metrics import write_run
+    from ecusim.twin import run_twin
+
+    sc = load_scenario(args.scenario)
+    if args.seed is not None:
+        sc = sc.model_copy(update={"seed": args.seed})
+    if note:
+        print(note, file=sys.stderr)
+    try:
+        codec = _codec(sc)
+        result = run_twin(sc, codec)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{args.scenario}: {exc}") from None
+    folder = _run_folder(sc, args.out)
+    s = write_run(result, folder, extra={"engine": "twin"})
+    if not args.no_figures:
+        from ecusim.figures import write_figures
+
+        write_figures(result, folder)
+    print(f"run folder: {folder}")
+    print(_headline(s))
+    return 0
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    # Until the node processes exist (issue: `ecu-sim up` over the bus), `up` runs the twin.
+    return cmd_twin(args, note="ecu-sim up: the bus processes are not implemented yet; "
+                               "running the in-process twin instead (same controller, plant and channel code)")
+
+
+def cmd_dbc(args: argparse.Namespace) -> int:
+    from bus import dbcgen
+
+    argv = ["--followers", str(args.followers), "--output", args.output]
+    return dbcgen.main(argv) or 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from ecusim import analysis
+
+    sc = load_scenario(args.scenario)
+    p = sc.controller_params()
+    result = analysis.analyze(p.w, p.h_d, p.T)
+    print(analysis.format_report(result))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="ecu-sim", description="CAN bus emulator for CACC-DIFT platoons")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def run_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("scenario", help="scenario YAML file, e.g. scenarios/ngsim.yaml")
+        p.add_argument("--out", help="run folder (default: runs/<name>-<time>)")
+        p.add_argument("--seed", type=int, help="override the scenario's seed")
+        p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+    p = sub.add_parser("up", help="run a scenario (currently: the in-process twin)")
+    run_options(p)
+    p.set_defaults(func=cmd_up)
+    p = sub.add_parser("twin", help="run a scenario in one process, without a bus")
+    run_options(p)
+    p.set_defaults(func=cmd_twin)
+    p = sub.add_parser("analyze", help="string stability and discrete stability of the scenario's controller")
+    p.add_argument("scenario")
+    p.set_defaults(func=cmd_analyze)
+    p = sub.add_parser("dbc", help="generate the platoon DBC with cantools")
+    p.add_argument("--followers", type=int, default=32)
+    p.add_argument("--output", default="dbc/platoon.dbc")
+    p.set_defaults(func=cmd_dbc)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except (ScenarioError, CliError) as exc:
+        print(f"ecu-sim: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ecu-sim: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # e.g. `ecu-sim analyze ... | head`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+
+
+if __name__ == "__main__":
+    sys.exit(main())

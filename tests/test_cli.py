@@ -1,0 +1,42 @@
+"""The `ecu-sim` console script end to end (real subprocesses)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "ecusim.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def test_dbc_command_regenerates_the_committed_file(tmp_path):
+    out = tmp_path / "platoon.dbc"
+    proc = _run("dbc", "--output", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_text() == (ROOT / "dbc" / "platoon.dbc").read_text()
+
+
+def test_analyze_prints_table_and_findings():
+    proc = _run("analyze", "scenarios/ngsim.yaml")
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout
+    for mode in ("CACC1", "CACC2", "CACC3", "ACC"):
+        assert any(line.startswith(mode + " ") for line in out.splitlines()), mode
+    assert "Findings" in out
+    assert "UNSTABLE" in out  # the literal eq. (19) ACC loop
+
+
+def test_up_says_it_runs_the_twin(tmp_path):
+    proc = _run("up", "scenarios/ngsim.yaml", "--out", str(tmp_path / "r"), "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    assert "twin" in proc.stderr.splitlines()[0]
+    assert (tmp_path / "r" / "summary.json").is_file()
+
+
+def test_missing_scenario_file():
+    proc = _run("twin", "scenarios/nope.yaml")
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "ecu-sim: error: scenarios/nope.yaml: cannot read scenario (No such file or directory)"
