@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import os
 import sys
@@ -97,6 +98,14 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+TOOLS = (
+    ("bus", "bus.hub", "run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1"),
+    ("dump", "bus.sniffer", "candump-style live sniffer on any bus the factory can open"),
+    ("busload", "bus.busload", "per-ID frame rates and bus load, like can-utils' canbusload"),
+    ("record", "bus.recorder", "record every frame of a bus to a candump -L log"),
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="ecu-sim", description="CAN bus emulator for CACC-DIFT platoons")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -117,6 +126,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("analyze", help="string stability and discrete stability of the scenario's controller")
     p.add_argument("scenario")
     p.set_defaults(func=cmd_analyze)
+    # Bus tools: each module offers add_arguments(parser) and run(args) -> int.
+    for name, module, help_text in TOOLS:
+        try:
+            mod = importlib.import_module(module)
+        except ImportError as exc:
+            if exc.name != module:
+                raise
+            continue
+        p = sub.add_parser(name, help=help_text, description=mod.__doc__.splitlines()[0] if mod.__doc__ else None)
+        mod.add_arguments(p)
+        p.set_defaults(func=mod.run)
     p = sub.add_parser("dbc", help="generate the platoon DBC with cantools")
     p.add_argument("--followers", type=int, default=32)
     p.add_argument("--output", default="dbc/platoon.dbc")

@@ -1,0 +1,68 @@
+"""The V2V channel emulator as a frame-in/frames-out object (DESIGN sections 3 and 6).
+
+It reads every ``V2V_BSM_j`` of step k (the leader's from the plant, the
+followers' from their ECUs), asks the seeded :class:`bus.loss.Channel` which
+links j -> j+1, j -> j+2 deliver, forwards each delivered BSM's payload bytes
+unchanged as ``V2V_Rx_j_d`` (so the E2E CRC is checked end to end by the
+receiving ECU), then sends ``CHAN_Done(k)``.
+"""
+
+from __future__ import annotations
+
+import can
+
+from bus import loss
+from bus.codec import Codec
+from ecu.node import END_OF_RUN
+
+
+class ChannelCore:
+    def __init__(self, codec: Codec, channel: loss.Channel, followers: int) -> None:
+        self.codec = codec
+        self.channel = channel
+        self.n = followers
+        msg = codec.message
+        self.id_sync = msg("SIM_Sync").frame_id
+        self.id_bsm = {msg(f"V2V_BSM_{j}").frame_id: j for j in range(followers + 1)}
+        self.rx_ids = [msg(f"V2V_Rx_{s}_{d}").frame_id for s, d in channel.links]
+        self.bsm: dict[int, bytes] = {}
+        self.pos: list[float] = [0.0] * (followers + 1)
+        self.k: int | None = None  # the step announced by SIM_Sync and not yet done
+        self.ended = False
+
+    def handle(self, frame: can.Message) -> list[can.Message]:
+        fid = frame.arbitration_id
+        if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
+            return []
+        j = self.id_bsm.get(fid)
+        if j is not None:
+            data = bytes(frame.data)
+            self.bsm[j] = data
+            # Position feeds the distance-dependent loss model. A corrupted BSM still
+            # occupies the medium; its position is whatever the bytes decode to.
+            self.pos[j] = self.codec.decode(frame).signals["Position"]
+        elif fid == self.id_sync:
+            k = int(self.codec.decode(frame).signals["Step"])
+            if k == END_OF_RUN:
+                self.ended = True
+                return []
+            self.k = k
+        else:
+            return []
+        if self.k is not None and len(self.bsm) == self.n + 1:
+            return self._decide()
+        return []
+
+    def _decide(self) -> list[can.Message]:
+        k = self.k
+        delivered = self.channel.step(k, self.pos)
+        out = [
+            can.Message(arbitration_id=rx_id, data=self.bsm[src], is_extended_id=False)
+            for rx_id, (src, _), ok in zip(self.rx_ids, self.channel.links, delivered) if ok
+        ]
+        n_ok = len(out)
+        out.append(self.codec.encode("CHAN_Done", {"Step": k, "Delivered": min(n_ok, 255),
+                                                   "Dropped": min(len(delivered) - n_ok, 255)}))
+        self.bsm.clear()
+        self.k = None
+        return out
