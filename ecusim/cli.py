@@ -31,7 +31,7 @@ def _run_folder(sc: Scenario, out: str | None) -> Path:
     return folder
 
 
-def _codec(sc: Scenario):
+def load_codec(sc: Scenario):
     from bus.codec import Codec
 
     codec = Codec.load(sc.dbc)
@@ -60,7 +60,7 @@ def cmd_twin(args: argparse.Namespace, note: str | None = None) -> int:
     if note:
         print(note, file=sys.stderr)
     try:
-        codec = _codec(sc)
+        codec = load_codec(sc)
         result = run_twin(sc, codec)
     except ScenarioError as exc:
         raise ScenarioError(f"{args.scenario}: {exc}") from None
@@ -76,9 +76,36 @@ def cmd_twin(args: argparse.Namespace, note: str | None = None) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    # Until the node processes exist (issue: `ecu-sim up` over the bus), `up` runs the twin.
-    return cmd_twin(args, note="ecu-sim up: the bus processes are not implemented yet; "
-                               "running the in-process twin instead (same controller, plant and channel code)")
+    from ecusim.supervisor import Supervisor
+
+    sc = load_scenario(args.scenario)
+    if args.seed is not None:
+        sc = sc.model_copy(update={"seed": args.seed})
+    if args.port is not None:
+        sc = sc.model_copy(update={"bus": sc.bus.model_copy(update={"options": {**sc.bus.options, "port": args.port}})})
+    try:
+        codec = load_codec(sc)
+        from ecusim import build
+
+        build.start(sc)  # validate the leader profile and duration before starting processes
+    except ScenarioError as exc:
+        raise ScenarioError(f"{args.scenario}: {exc}") from None
+    folder = _run_folder(sc, args.out)
+    live = sys.stderr.isatty() and not args.quiet
+    sup = Supervisor(sc, codec, folder, live=live, figures=not args.no_figures, timeout_s=args.timeout)
+    status, reason = sup.run()
+    print(f"run folder: {folder}")
+    s = sup.summary
+    if status == 0 and "vehicles" in s:
+        print(_headline(s))
+        bus = s.get("bus", {}).get("channels", {})
+        for name, ch in bus.items():
+            print(f"bus {name}: {ch.get('frames')} frames recorded, {ch.get('rate_hz', 0):.0f} frames/s and "
+                  f"{ch.get('load_percent', 0):.1f} % load at {s['bus'].get('bitrate', 0) // 1000} kbit/s "
+                  f"(over {s['bus'].get('basis')})")
+    else:
+        print(f"ecu-sim up: run failed: {reason}", file=sys.stderr)
+    return status
 
 
 def cmd_dbc(args: argparse.Namespace) -> int:
@@ -103,6 +130,7 @@ TOOLS = (
     ("dump", "bus.sniffer", "candump-style live sniffer on any bus the factory can open"),
     ("busload", "bus.busload", "per-ID frame rates and bus load, like can-utils' canbusload"),
     ("record", "bus.recorder", "record every frame of a bus to a candump -L log"),
+    ("node", "ecusim.nodes", "run one node (plant, channel or an ECU) against a running bus"),
 )
 
 
@@ -117,8 +145,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, help="override the scenario's seed")
         p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
-    p = sub.add_parser("up", help="run a scenario (currently: the in-process twin)")
+    p = sub.add_parser("up", help="run a scenario: hub, plant, channel emulator and one ECU process per follower")
     run_options(p)
+    p.add_argument("--port", type=int, help="hub port (default: the scenario's, else 29536; 0 = any free port)")
+    p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds (default 600)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no live progress display")
     p.set_defaults(func=cmd_up)
     p = sub.add_parser("twin", help="run a scenario in one process, without a bus")
     run_options(p)
@@ -153,6 +184,14 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, CliError) as exc:
         print(f"ecu-sim: error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:
+        from bus.codec import CodecError
+        from bus.factory import BusLost, BusUnavailable
+
+        if isinstance(exc, (BusUnavailable, BusLost, CodecError)):
+            print(f"ecu-sim: error: {exc}", file=sys.stderr)
+            return 1
+        raise
     except KeyboardInterrupt:
         print("ecu-sim: interrupted", file=sys.stderr)
         return 130

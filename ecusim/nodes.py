@@ -1,0 +1,220 @@
+"""The node processes: thin shells that move frames between the bus and the pure cores.
+
+Each node opens the bus through the one factory (:func:`bus.factory.open_bus`),
+reports ``ready``, then loops ``recv -> core.handle -> send`` until the plant's
+end-of-run ``SIM_Sync``, a signal, or the loss of the bus.  The supervisor runs
+them as forked processes; ``ecu-sim node ecu --vehicle 3 ...`` runs one alone
+(e.g. against a bus started elsewhere), printing its reports as JSON lines.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from bus.codec import Codec
+from bus.factory import BusLost, open_bus
+from ecusim.scenario import BusConfig, Scenario
+
+log = logging.getLogger(__name__)
+
+Report = Callable[..., None]  # report(event, **fields)
+
+#: Exit statuses of a node process
+EXIT_OK, EXIT_ERROR, EXIT_BUS_LOST, EXIT_STEP_TIMEOUT = 0, 1, 3, 4
+
+
+def print_report(event: str, **fields) -> None:
+    print(json.dumps({"event": event, **fields}), flush=True)
+
+
+def _serve(bus, core, report: Report, name: str) -> int:
+    """recv -> handle -> send until the end of the run."""
+    recv, send, handle = bus.recv, bus.send, core.handle
+    report("ready", node=name)
+    while not core.ended:
+        frame = recv(1.0)
+        if frame is not None:
+            for out in handle(frame):
+                send(out)
+    report("exit", node=name, reason="end of run")
+    return EXIT_OK
+
+
+def _run(name: str, bus_cfg: BusConfig, make_core, report: Report) -> int:
+    core = make_core()
+    bus = open_bus(bus_cfg)
+    try:
+        return _serve(bus, core, report, name)
+    except BusLost as exc:
+        log.error("%s: bus lost: %s", name, exc)
+        report("exit", node=name, reason=f"bus lost: {exc}")
+        return EXIT_BUS_LOST
+    finally:
+        bus.shutdown()
+
+
+def run_ecu(sc: Scenario, vehicle: int, bus_cfg: BusConfig, codec: Codec, report: Report = print_report) -> int:
+    from ecu.node import EcuCore
+
+    return _run(f"ecu{vehicle}", bus_cfg, lambda: EcuCore(codec, sc.controller_params(), vehicle), report)
+
+
+def run_channel(sc: Scenario, bus_cfg: BusConfig, codec: Codec, report: Report = print_report) -> int:
+    from bus.channel import ChannelCore
+    from ecusim import build
+
+    return _run("channel", bus_cfg, lambda: ChannelCore(codec, build.channel(sc), sc.platoon.followers), report)
+
+
+def run_recorder(sc: Scenario, bus_cfg: BusConfig, codec: Codec, path: Path, report: Report = print_report) -> int:
+    """Write every frame to ``path`` (candump -L) until the end-of-run SIM_Sync."""
+    from bus.recorder import Recorder
+    from ecu.node import END_OF_RUN
+
+    end = codec.encode("SIM_Sync", {"Step": END_OF_RUN})
+    end_id, end_data = end.arbitration_id, bytes(end.data)
+    bus = open_bus(bus_cfg)
+    rec = Recorder(None, path, channel=bus_cfg.channel or "vcan0")
+    try:
+        report("ready", node="recorder")
+        recv, write = bus.recv, rec.write
+        while True:
+            frame = recv(1.0)
+            if frame is not None:
+                write(frame)
+                if frame.arbitration_id == end_id and bytes(frame.data) == end_data:
+                    break
+        report("exit", node="recorder", reason="end of run", frames=rec.frames)
+        return EXIT_OK
+    except BusLost as exc:
+        report("exit", node="recorder", reason=f"bus lost: {exc}", frames=rec.frames)
+        return EXIT_BUS_LOST
+    finally:
+        rec.close()
+        bus.shutdown()
+
+
+def bus_summary(log_path: Path, codec: Codec, sim_time_s: float | None = None) -> dict:
+    """Frame counts, rates and bus load of a recorded run (bus.stats on the log).
+
+    In lockstep the frames of ``sim_time_s`` simulated seconds pass in less wall time, so rates
+    and load are taken over the simulated time: the load the same traffic puts on a real bus
+    at the design cycle of 100 ms. (Wall-clock windows would only measure the emulator's speed.)
+    """
+    from bus.stats import analyze_log, dbc_bitrate, message_names
+
+    bitrate = dbc_bitrate(codec.db) or 500_000
+    d = analyze_log(log_path, bitrate=bitrate, names=message_names(codec.db), duration=sim_time_s).to_dict()
+    if sim_time_s is not None:
+        d["basis"] = "simulated time"
+        for ch in d["channels"].values():
+            ch.pop("peak_window_load_percent", None)
+            ch.pop("windows_over_threshold", None)
+    else:
+        d["basis"] = "wall time"
+    return d
+
+
+class StepTimeout(Exception):
+    pass
+
+
+def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, report: Report = print_report,
+              step_timeout: float = 10.0, progress_every_s: float = 0.2, figures: bool = True) -> int:
+    """Step the platoon in lockstep over the bus and write the run folder (also when it fails)."""
+    from ecusim.metrics import write_run
+    from plant.node import PlantStepper
+
+    stepper = PlantStepper(codec, sc)
+    bus = open_bus(bus_cfg)
+    status, error = EXIT_OK, None
+    t0 = time.perf_counter()
+    try:
+        report("ready", node="plant")
+        recv, send, handle = bus.recv, bus.send, stepper.handle
+        next_report = 0.0
+        while not stepper.done:
+            for f in stepper.begin():
+                send(f)
+            deadline = time.monotonic() + step_timeout
+            while not stepper.complete:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise StepTimeout(f"step {stepper.k}: no {stepper.missing()} within {step_timeout:g} s")
+                frame = recv(min(remaining, 0.5))
+                if frame is not None:
+                    handle(frame)
+            stepper.finish()
+            now = time.perf_counter()
+            if now >= next_report:
+                next_report = now + progress_every_s
+                k = stepper.k
+                report("progress", step=k, steps=stepper.steps, t=k * sc.dt, wall=now - t0,
+                       modes=stepper.M[k - 1, 1:].tolist())
+        send(stepper.end_frame())
+    except StepTimeout as exc:
+        status, error = EXIT_STEP_TIMEOUT, str(exc)
+    except BusLost as exc:
+        status, error = EXIT_BUS_LOST, f"bus lost: {exc}"
+    finally:
+        wall = time.perf_counter() - t0
+        bus.shutdown()
+        result = stepper.result(wall)
+        summary = write_run(result, folder, extra={
+            "engine": "lockstep", "complete": status == EXIT_OK, "error": error,
+            "rejected_commands": stepper.rejected_cmds})
+        if figures and len(result.t):
+            from ecusim.figures import write_figures
+
+            write_figures(result, folder)
+        report("done", node="plant", status=status, error=error, folder=str(folder), summary=summary)
+    return status
+
+
+# ---- `ecu-sim node ...` ------------------------------------------------------------------
+
+
+def add_arguments(p) -> None:
+    p.add_argument("role", choices=("plant", "channel", "ecu"), help="which node to run")
+    p.add_argument("scenario", help="scenario YAML file (controller, channel and bus settings)")
+    p.add_argument("--vehicle", type=int, help="follower index for role ecu (1..N)")
+    p.add_argument("--host", help="override the scenario's bus host")
+    p.add_argument("--port", type=int, help="override the scenario's bus port")
+    p.add_argument("--out", help="run folder for role plant (default runs/<name>-node)")
+
+
+def bus_config(sc: Scenario, host: str | None = None, port: int | None = None) -> BusConfig:
+    options = dict(sc.bus.options)
+    if host is not None:
+        options["host"] = host
+    if port is not None:
+        options["port"] = port
+    return sc.bus.model_copy(update={"options": options})
+
+
+def run(args) -> int:
+    from ecusim.cli import CliError, load_codec
+    from ecusim.scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    codec = load_codec(sc)
+    cfg = bus_config(sc, args.host, args.port)
+    if args.role == "ecu":
+        if args.vehicle is None or not 1 <= args.vehicle <= sc.platoon.followers:
+            raise CliError(f"--vehicle must be 1..{sc.platoon.followers} for role ecu")
+        return run_ecu(sc, args.vehicle, cfg, codec)
+    if args.role == "channel":
+        return run_channel(sc, cfg, codec)
+    folder = Path(args.out) if args.out else sc.output_dir / f"{sc.name}-node"
+    return run_plant(sc, cfg, codec, folder)
+
+
+if __name__ == "__main__":
+    from ecusim.cli import main
+
+    sys.exit(main(["node", *sys.argv[1:]]))

@@ -1,0 +1,181 @@
+"""`ecu-sim up` end to end: real node processes over the real hub, against the twin."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+DBC = ROOT / "dbc" / "platoon.dbc"
+
+
+def _scenario(tmp_path, name="short", **changes):
+    data = yaml.safe_load((ROOT / "scenarios" / "ngsim.yaml").read_text())
+    data["leader"]["profile"] = str(ROOT / "scenarios" / "data" / "ngsim_i80_leader.csv")
+    data["dbc"] = str(DBC)
+    data["duration"] = 20.0
+    for key, value in changes.items():
+        node = data
+        *parents, last = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[last] = value
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "ecusim.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def _processes_named(prefix):
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if (d / "comm").read_text().strip().startswith(prefix):
+                    found.append(int(d.name))
+            except OSError:
+                pass
+    return found
+
+
+def _pid_alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] if Path(f"/proc/{pid}").exists() else "X"
+    return state != "Z"
+
+
+@pytest.fixture
+def no_orphans():
+    before = set(_processes_named("ecu-sim-"))
+    yield
+    deadline = time.monotonic() + 5
+    while set(_processes_named("ecu-sim-")) - before and time.monotonic() < deadline:
+        time.sleep(0.05)
+    left = set(_processes_named("ecu-sim-")) - before
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"processes left behind: {left}"
+
+
+def _up(scenario, out, *extra, timeout=120):
+    return _cli("up", str(scenario), "--out", str(out), "--port", "0", "--no-figures", "--quiet", *extra,
+                timeout=timeout)
+
+
+def _twin(scenario, out):
+    proc = _cli("twin", str(scenario), "--out", str(out), "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    return (out / "trajectory.csv").read_bytes()
+
+
+@pytest.mark.parametrize("changes", [
+    {},  # CACC-DIFT, the NGSIM scenario's distance-dependent loss
+    {"controller.policy": "fift"},
+    {"channel.loss": {"model": "bernoulli", "loss_1hop": 0.3, "loss_2hop": 0.5}, "seed": 11},
+], ids=["dift", "fift", "bernoulli"])
+def test_lockstep_equals_twin(tmp_path, no_orphans, changes):
+    sc = _scenario(tmp_path, **changes)
+    proc = _up(sc, tmp_path / "up")
+    assert proc.returncode == 0, proc.stderr
+    assert f"run folder: {tmp_path / 'up'}" in proc.stdout
+    assert (tmp_path / "up" / "trajectory.csv").read_bytes() == _twin(sc, tmp_path / "twin")
+    summary = json.loads((tmp_path / "up" / "summary.json").read_text())
+    assert summary["engine"] == "lockstep" and summary["complete"] and summary["run"]["status"] == 0
+    assert all(p["exitcode"] == 0 for name, p in summary["run"]["processes"].items() if name != "hub")
+
+
+def test_every_frame_is_recorded_and_decodes(tmp_path, no_orphans):
+    sc = _scenario(tmp_path, duration=5.0)
+    proc = _up(sc, tmp_path / "up")
+    assert proc.returncode == 0, proc.stderr
+    frames = list(can.LogReader(str(tmp_path / "up" / "bus.log")))
+    summary = json.loads((tmp_path / "up" / "summary.json").read_text())
+    delivered = sum(round(l["pdr"] * 50) for l in summary["links"])
+    N, steps = 9, 50
+    # per step: 2N sensor frames + leader BSM + SIM_Sync, 3N ECU frames, deliveries + CHAN_Done; then END sync
+    assert len(frames) == steps * (2 * N + 2 + 3 * N + 1) + delivered + 1
+    db = cantools.database.load_file(str(DBC))
+    names = [db.get_message_by_frame_id(f.arbitration_id).name for f in frames]
+    assert names[:3] == ["PLANT_Radar_1", "PLANT_Ego_1", "PLANT_Radar_2"]
+    assert names.count("SIM_Sync") == steps + 1 and names.count("CHAN_Done") == steps
+    assert summary["bus"]["channels"]["vcan0"]["frames"] == len(frames)
+
+
+def test_outage_switches_mode_in_status_frames_events_and_trajectory(tmp_path, no_orphans):
+    # Link 3 -> 4 down from t = 5 s for 2 s, otherwise a perfect channel: vehicle 4 loses beta
+    # one step later (its V2V inputs are those delivered in the previous step) -> CACC2.
+    sc = _scenario(tmp_path, duration=10.0, **{"channel.loss": {"model": "perfect"},
+                                               "channel.outages": [{"start": 5.0, "duration": 2.0, "src": 2, "dst": 4}]})
+    proc = _up(sc, tmp_path / "up")
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "up"
+    db = cantools.database.load_file(str(DBC))
+    status = db.get_message_by_name("ECU_Status_4")
+    modes = {}
+    for f in can.LogReader(str(out / "bus.log")):
+        if f.arbitration_id == status.frame_id:
+            s = status.decode(f.data)
+            modes[s["Step"]] = (str(s["Mode"]), s["Alpha"], s["Beta"])
+    assert all(modes[k] == ("CACC2", 1, 0) for k in range(51, 71))
+    assert modes[50] == ("CACC1", 1, 1) and modes[71] == ("CACC1", 1, 1)
+    events = [json.loads(l) for l in (out / "events.jsonl").read_text().splitlines()]
+    switches = [(e["step"], e["from"], e["to"]) for e in events if e["event"] == "mode_switch" and e["vehicle"] == 4]
+    assert (51, "CACC1", "CACC2") in switches and (71, "CACC2", "CACC1") in switches
+    rows = [l.split(",") for l in (out / "trajectory.csv").read_text().splitlines()[1:]]
+    traj = {round(float(r[0]) * 10): r[6] for r in rows if r[1] == "4"}
+    assert traj[51] == traj[70] == "CACC2" and traj[50] == traj[71] == "CACC1"
+
+
+def test_killed_ecu_ends_the_run_with_a_clear_report(tmp_path, no_orphans):
+    sc = _scenario(tmp_path, duration=240.0)
+    out = tmp_path / "up"
+    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(sc), "--out", str(out), "--port", "0",
+                           "--no-figures", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not _processes_named("ecu-sim-plant") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _processes_named("ecu-sim-plant"), "the run did not start"
+        time.sleep(0.5)
+        victims = _processes_named("ecu-sim-ecu4")
+        assert len(victims) == 1
+        os.kill(victims[0], signal.SIGKILL)
+        stdout, stderr = up.communicate(timeout=30)
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.communicate()
+    assert up.returncode == 1
+    assert f"ecu4 (pid {victims[0]}) was killed by SIGKILL" in stderr
+    assert "Traceback" not in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"]["status"] == 1 and summary["run"]["processes"]["ecu4"]["exitcode"] == -9
+    hub_pid = summary["run"]["processes"]["hub"]["pid"]
+    assert not _pid_alive(hub_pid)
+    # what ran before the crash is in the run folder
+    assert (out / "trajectory.csv").stat().st_size > 0 and (out / "bus.log").stat().st_size > 0
+
+
+def test_unreachable_bus_fails_with_one_line(tmp_path, no_orphans):
+    sc = _scenario(tmp_path, **{"bus": {"interface": "socketcand", "channel": "vcan0",
+                                        "options": {"host": "127.0.0.1", "port": 9}}})
+    proc = _cli("up", str(sc), "--out", str(tmp_path / "up"), "--no-figures", "--quiet", timeout=60)
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot reach the bus" in lines[0] and "127.0.0.1:9" in lines[0]
