@@ -25,7 +25,8 @@ class ChannelCore:
         self.id_sync = msg("SIM_Sync").frame_id
         self.id_bsm = {msg(f"V2V_BSM_{j}").frame_id: j for j in range(followers + 1)}
         self.rx_ids = [msg(f"V2V_Rx_{s}_{d}").frame_id for s, d in channel.links]
-        self.bsm: dict[int, bytes] = {}
+        self.bsm: dict[int, tuple[bytes, float]] = {}  # the open step's BSMs: sender -> (payload, position)
+        self.leader_next: tuple[bytes, float] | None = None
         self.pos: list[float] = [0.0] * (followers + 1)
         self.k: int | None = None  # the step announced by SIM_Sync and not yet done
         self.ended = False
@@ -36,33 +37,42 @@ class ChannelCore:
             return []
         j = self.id_bsm.get(fid)
         if j is not None:
-            data = bytes(frame.data)
-            self.bsm[j] = data
             # Position feeds the distance-dependent loss model. A corrupted BSM still
             # occupies the medium; its position is whatever the bytes decode to.
-            self.pos[j] = self.codec.decode(frame).signals["Position"]
-        elif fid == self.id_sync:
-            k = int(self.codec.decode(frame).signals["Step"])
-            if k == END_OF_RUN:
-                self.ended = True
-                return []
-            self.k = k
-        else:
+            entry = (bytes(frame.data), self.codec.decode(frame).signals["Position"])
+            if j == 0:
+                self.leader_next = entry  # the plant sends it just before SIM_Sync(k)
+            elif self.k is not None:
+                self.bsm[j] = entry
+                if len(self.bsm) == self.n + 1:
+                    return self._decide()
+            return []  # (an ECU's BSM after its step was decided is late: dropped)
+        if fid != self.id_sync:
             return []
-        if self.k is not None and len(self.bsm) == self.n + 1:
-            return self._decide()
-        return []
+        k = int(self.codec.decode(frame).signals["Step"])
+        # a new step while the last is open: some BSM never came (a late or dead ECU);
+        # decide with what arrived, links from silent senders are not delivered
+        out = self._decide() if self.k is not None else []
+        if k == END_OF_RUN:
+            self.ended = True
+            return out
+        self.k = k
+        self.bsm = {0: self.leader_next} if self.leader_next is not None else {}
+        self.leader_next = None
+        return out
 
     def _decide(self) -> list[can.Message]:
-        k = self.k
-        delivered = self.channel.step(k, self.pos)
+        k, bsm, pos = self.k, self.bsm, self.pos
+        for j, (_, p) in bsm.items():
+            pos[j] = p  # a silent sender keeps its last known position
+        delivered = self.channel.step(k, pos)
         out = [
-            can.Message(arbitration_id=rx_id, data=self.bsm[src], is_extended_id=False)
-            for rx_id, (src, _), ok in zip(self.rx_ids, self.channel.links, delivered) if ok
+            can.Message(arbitration_id=rx_id, data=bsm[src][0], is_extended_id=False)
+            for rx_id, (src, _), ok in zip(self.rx_ids, self.channel.links, delivered) if ok and src in bsm
         ]
         n_ok = len(out)
         out.append(self.codec.encode("CHAN_Done", {"Step": k, "Delivered": min(n_ok, 255),
                                                    "Dropped": min(len(delivered) - n_ok, 255)}))
-        self.bsm.clear()
+        self.bsm = {}
         self.k = None
         return out

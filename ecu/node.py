@@ -28,12 +28,16 @@ class _Rx:
     accel: float
     counter: int | None
     ok: bool
+    stamp: float  # bus timestamp of the frame
 
 
 class EcuCore:
     """Follower ``vehicle``'s ECU: decodes its frames by DBC name, runs the controller."""
 
-    def __init__(self, codec: Codec, params: ControllerParams, vehicle: int) -> None:
+    def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, max_age_s: float | None = None) -> None:
+        """``max_age_s`` None: lockstep freshness (the frame's counter is that of step k-1);
+        a number: real-time freshness by age (received at most that long before SIM_Sync, and
+        not a repeat of the counter already used)."""
         self.codec = codec
         self.vehicle = i = vehicle
         self.ctrl = Controller(params, vehicle)
@@ -48,6 +52,9 @@ class EcuCore:
         self.radar: dict | None = None
         self.ego: dict | None = None
         self.rx: dict[int, _Rx] = {}
+        self.max_age_s = max_age_s
+        self.used_counter: dict[int, int | None] = {}
+        self.sync_stamp = 0.0
         self.rejected = 0  # frames rejected (E2E or freshness) since the last step
         self.last_step: int | None = None
         self.ended = False
@@ -63,9 +70,10 @@ class EcuCore:
             self.ego = self.codec.decode(frame).signals
         elif fid in self.id_rx:
             d = self.codec.decode(frame)
-            self.rx[self.id_rx[fid]] = _Rx(d.signals["Accel"], d.counter, bool(d.e2e_ok))
+            self.rx[self.id_rx[fid]] = _Rx(d.signals["Accel"], d.counter, bool(d.e2e_ok), frame.timestamp)
         elif fid == self.id_sync:
             k = self.codec.decode(frame).signals["Step"]
+            self.sync_stamp = frame.timestamp
             if k == END_OF_RUN:
                 self.ended = True
                 return []
@@ -76,7 +84,12 @@ class EcuCore:
         rx = self.rx.pop(hop, None)
         if rx is None:
             return None
-        if rx.ok and rx.counter == (k - 1) % 16:
+        if self.max_age_s is None:
+            fresh = rx.counter == (k - 1) % 16
+        else:
+            fresh = self.sync_stamp - rx.stamp <= self.max_age_s and rx.counter != self.used_counter.get(hop)
+        if rx.ok and fresh:
+            self.used_counter[hop] = rx.counter
             return rx.accel
         self.rejected += 1
         log.debug("ECU %d step %d: rejected V2V hop %d (e2e %s, counter %s)", self.vehicle, k, hop, rx.ok, rx.counter)

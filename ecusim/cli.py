@@ -184,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, CliError) as exc:
         print(f"ecu-sim: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `ecu-sim analyze ... | head`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except Exception as exc:
         from bus.codec import CodecError
         from bus.factory import BusLost, BusUnavailable
@@ -195,9 +198,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("ecu-sim: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # e.g. `ecu-sim analyze ... | head`
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 141
 
 
 if __name__ == "__main__":

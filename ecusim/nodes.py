@@ -61,7 +61,8 @@ def _run(name: str, bus_cfg: BusConfig, make_core, report: Report) -> int:
 def run_ecu(sc: Scenario, vehicle: int, bus_cfg: BusConfig, codec: Codec, report: Report = print_report) -> int:
     from ecu.node import EcuCore
 
-    return _run(f"ecu{vehicle}", bus_cfg, lambda: EcuCore(codec, sc.controller_params(), vehicle), report)
+    max_age = 1.5 * sc.dt / sc.timing.speedup if sc.timing.mode == "realtime" else None
+    return _run(f"ecu{vehicle}", bus_cfg, lambda: EcuCore(codec, sc.controller_params(), vehicle, max_age), report)
 
 
 def run_channel(sc: Scenario, bus_cfg: BusConfig, codec: Codec, report: Report = print_report) -> int:
@@ -124,39 +125,84 @@ class StepTimeout(Exception):
     pass
 
 
+def _lockstep(stepper, bus, step_timeout: float, on_step) -> None:
+    """Each step: send the step's frames, wait for every command and CHAN_Done, integrate."""
+    recv, send, handle = bus.recv, bus.send, stepper.handle
+    while not stepper.done:
+        for f in stepper.begin():
+            send(f)
+        deadline = time.monotonic() + step_timeout
+        while not stepper.complete:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise StepTimeout(f"step {stepper.k}: no {stepper.missing()} within {step_timeout:g} s")
+            frame = recv(min(remaining, 0.5))
+            if frame is not None:
+                handle(frame)
+        stepper.finish()
+        on_step()
+
+
+def _realtime(stepper, bus, period: float, on_step) -> list[float]:
+    """Send step k at t0 + k*period on the wall clock, never wait for the nodes: at each tick
+    the previous step is closed with what arrived (missing commands are deadline misses).
+    Returns the jitter of every tick: how late its SIM_Sync went out, in seconds."""
+    recv, send, handle, now = bus.recv, bus.send, stepper.handle, time.monotonic
+    jitter = []
+    t0 = now() + 0.05
+    for k in range(stepper.steps + 1):
+        target = t0 + k * period
+        while (left := target - now()) > 0:
+            frame = recv(left)
+            if frame is not None:
+                handle(frame)
+        if k:
+            stepper.finish()
+            on_step()
+        if k < stepper.steps:
+            for f in stepper.begin():
+                send(f)
+            jitter.append(now() - target)
+    return jitter
+
+
+def _percentiles_ms(xs: list[float]) -> dict:
+    import numpy as np
+
+    if not xs:
+        return {}
+    a = np.asarray(xs) * 1000.0
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
 def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, report: Report = print_report,
               step_timeout: float = 10.0, progress_every_s: float = 0.2, figures: bool = True) -> int:
-    """Step the platoon in lockstep over the bus and write the run folder (also when it fails)."""
+    """Step the platoon over the bus (lockstep or real time) and write the run folder, also when it fails."""
     from ecusim.metrics import write_run
     from plant.node import PlantStepper
 
     stepper = PlantStepper(codec, sc)
     bus = open_bus(bus_cfg)
-    status, error = EXIT_OK, None
+    status, error, jitter = EXIT_OK, None, []
     t0 = time.perf_counter()
+    next_report = [0.0]
+
+    def on_step() -> None:
+        t = time.perf_counter()
+        if t >= next_report[0]:
+            next_report[0] = t + progress_every_s
+            k = stepper.k
+            report("progress", step=k, steps=stepper.steps, t=k * sc.dt, wall=t - t0,
+                   modes=stepper.M[k - 1, 1:].tolist())
+
+    realtime = sc.timing.mode == "realtime"
     try:
         report("ready", node="plant")
-        recv, send, handle = bus.recv, bus.send, stepper.handle
-        next_report = 0.0
-        while not stepper.done:
-            for f in stepper.begin():
-                send(f)
-            deadline = time.monotonic() + step_timeout
-            while not stepper.complete:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise StepTimeout(f"step {stepper.k}: no {stepper.missing()} within {step_timeout:g} s")
-                frame = recv(min(remaining, 0.5))
-                if frame is not None:
-                    handle(frame)
-            stepper.finish()
-            now = time.perf_counter()
-            if now >= next_report:
-                next_report = now + progress_every_s
-                k = stepper.k
-                report("progress", step=k, steps=stepper.steps, t=k * sc.dt, wall=now - t0,
-                       modes=stepper.M[k - 1, 1:].tolist())
-        send(stepper.end_frame())
+        if realtime:
+            jitter = _realtime(stepper, bus, sc.dt / sc.timing.speedup, on_step)
+        else:
+            _lockstep(stepper, bus, step_timeout, on_step)
+        bus.send(stepper.end_frame())
     except StepTimeout as exc:
         status, error = EXIT_STEP_TIMEOUT, str(exc)
     except BusLost as exc:
@@ -165,9 +211,13 @@ def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, repo
         wall = time.perf_counter() - t0
         bus.shutdown()
         result = stepper.result(wall)
-        summary = write_run(result, folder, extra={
-            "engine": "lockstep", "complete": status == EXIT_OK, "error": error,
-            "rejected_commands": stepper.rejected_cmds})
+        extra = {"engine": "realtime" if realtime else "lockstep", "complete": status == EXIT_OK, "error": error,
+                 "rejected_commands": stepper.rejected_cmds}
+        if realtime:
+            extra["timing"] = {"mode": "realtime", "speedup": sc.timing.speedup, "period_ms": 1000 * sc.dt / sc.timing.speedup,
+                               "jitter_ms": _percentiles_ms(jitter), "deadline_misses": stepper.misses,
+                               "late_commands": stepper.late_cmds}
+        summary = write_run(result, folder, extra=extra)
         if figures and len(result.t):
             from ecusim.figures import write_figures
 

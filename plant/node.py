@@ -41,6 +41,11 @@ class PlantStepper:
         self.links = loss.platoon_links(n)
         self.id_rx = {msg(f"V2V_Rx_{s}_{d}").frame_id: j for j, (s, d) in enumerate(self.links)}
         self.rejected_cmds = 0
+        self.late_cmds = 0  # real time: commands that arrived after their step closed
+        self.misses = 0  # real time: (step, vehicle) commands missing at the deadline
+        self.events: list[dict] = []
+        self.last_u = [0.0] * n
+        self.realtime = sc.timing.mode == "realtime"
         K = self.steps
         self.X = np.empty((K, n + 1))
         self.V = np.empty((K, n + 1))
@@ -89,6 +94,8 @@ class PlantStepper:
             d = self.codec.decode(frame)
             if d.e2e_ok and d.counter == k % 16:
                 self.u[self.id_cmd[fid] - 1] = d.signals["AccelCmd"]
+            elif self.realtime and d.e2e_ok and d.counter == (k - 1) % 16:
+                self.late_cmds += 1  # answered the previous step after its deadline
             else:
                 self.rejected_cmds += 1
                 log.warning("step %d: rejected %s (e2e %s, counter %s)", k, d.name, d.e2e_ok, d.counter)
@@ -120,11 +127,27 @@ class PlantStepper:
         return ", ".join(parts)
 
     def finish(self) -> None:
-        """Record step k and integrate to k+1 with the received commands."""
+        """Record step k and integrate to k+1 with the received commands.
+
+        A command still missing (only possible in real time: the plant does not wait) is a
+        deadline miss: the vehicle holds its last command, and the mode of the last status.
+        """
         k, c = self.core.k, self.core
         self.X[k] = c.x
         self.V[k] = c.v
+        for i, ui in enumerate(self.u, start=1):
+            if ui is None:
+                self.misses += 1
+                self.u[i - 1] = self.last_u[i - 1]
+                self.events.append({"t": round(k * self.sc.dt, 6), "step": k, "event": "deadline_miss",
+                                    "vehicle": i, "held_u": self.last_u[i - 1]})
+        if self.status_seen < self.n and k > 0:
+            missing = self.M[k, 1:] == LEADER_MODE
+            self.M[k, 1:][missing] = self.M[k - 1, 1:][missing]
+            self.AL[k, 1:][missing] = self.AL[k - 1, 1:][missing]
+            self.BE[k, 1:][missing] = self.BE[k - 1, 1:][missing]
         u = [float(x) for x in self.u]
+        self.last_u = u
         self.A[k, 0] = c.leader_command()
         self.A[k, 1:] = u
         c.advance(u)
@@ -133,7 +156,7 @@ class PlantStepper:
     def result(self, wall_time_s: float = 0.0, events: list[dict] | None = None) -> RunResult:
         K = self.core.k  # steps actually run
         M = self.M[:K]
-        ev = mode_switch_events(M, self.sc.dt) + list(events or [])
+        ev = mode_switch_events(M, self.sc.dt) + self.events + list(events or [])
         ev.sort(key=lambda e: e["step"])
         return RunResult(scenario=self.sc, t=np.arange(K) * self.sc.dt, x=self.X[:K], v=self.V[:K],
                          a=self.A[:K], mode=M, alpha=self.AL[:K], beta=self.BE[:K], links=list(self.links),

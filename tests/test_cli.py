@@ -29,11 +29,10 @@ def test_analyze_prints_table_and_findings():
     assert "UNSTABLE" in out  # the literal eq. (19) ACC loop
 
 
-def test_up_says_it_runs_the_twin(tmp_path):
-    proc = _run("up", "scenarios/ngsim.yaml", "--out", str(tmp_path / "r"), "--no-figures")
-    assert proc.returncode == 0, proc.stderr
-    assert "twin" in proc.stderr.splitlines()[0]
-    assert (tmp_path / "r" / "summary.json").is_file()
+def test_analyze_survives_a_closed_pipe():
+    proc = subprocess.run(f"{sys.executable} -m ecusim.cli analyze scenarios/ngsim.yaml | head -1", shell=True,
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.stdout.startswith("String stability") and "Traceback" not in proc.stderr
 
 
 def test_missing_scenario_file():

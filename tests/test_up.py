@@ -179,3 +179,22 @@ def test_unreachable_bus_fails_with_one_line(tmp_path, no_orphans):
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot reach the bus" in lines[0] and "127.0.0.1:9" in lines[0]
+
+
+def test_realtime_mode_paces_the_wall_clock(tmp_path, no_orphans):
+    sc = _scenario(tmp_path, duration=3.0, **{"timing": {"mode": "realtime", "speedup": 1.0},
+                                              "platoon.followers": 3})
+    t0 = time.monotonic()
+    proc = _up(sc, tmp_path / "up")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((tmp_path / "up" / "summary.json").read_text())
+    t = summary["timing"]
+    assert summary["engine"] == "realtime" and t["period_ms"] == 100.0
+    # 30 ticks 100 ms apart: the stepping takes at least 2.9 s of wall clock
+    assert summary["wall_time_s"] >= 2.9 and time.monotonic() - t0 >= 2.9
+    assert set(t["jitter_ms"]) == {"p50", "p99", "max"} and 0 <= t["jitter_ms"]["p50"] <= t["jitter_ms"]["max"]
+    # a 100 ms budget for a few ms of work: nothing is late on an idle machine, and every
+    # miss is accounted for as an event
+    misses = [l for l in (tmp_path / "up" / "events.jsonl").read_text().splitlines() if "deadline_miss" in l]
+    assert len(misses) == t["deadline_misses"] <= 3
+    assert summary["steps"] == 30

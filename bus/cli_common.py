@@ -1,0 +1,166 @@
+"""What the bus tools (`ecu-sim dump`, `busload`, `record`) share: bus options, errors, stop signals."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "platoon.dbc"
+DEFAULT_CHANNEL = "vcan0"
+DEFAULT_PORT = 29536
+
+
+class ToolError(Exception):
+    """A user or environment error: printed as one line, exit status ``code``."""
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("bus", "default: the project's hub on 127.0.0.1:29536, channel vcan0")
+    g.add_argument("--scenario", metavar="FILE",
+                   help="use this scenario's bus: section (other bus options override it)")
+    g.add_argument("-i", "--interface", help="hub (default), or any python-can interface, e.g. socketcan, virtual")
+    g.add_argument("-c", "--channel", help=f"channel (default {DEFAULT_CHANNEL} for the hub)")
+    g.add_argument("--host", help="hub/socketcand host (default 127.0.0.1)")
+    g.add_argument("--port", type=int, help=f"hub/socketcand port (default {DEFAULT_PORT})")
+    g.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra keyword for the bus (repeatable), e.g. --bus-option tcp_tune=True")
+    g.add_argument("--open-timeout", type=float, default=5.0, metavar="S",
+                   help="give up opening the bus after S seconds (default 5)")
+
+
+def _cast(text: str):
+    from can.util import cast_from_string
+
+    return cast_from_string(text)
+
+
+def bus_config(args: argparse.Namespace):
+    """(BusConfig, Scenario or None) from the bus options."""
+    from ecusim.scenario import BusConfig, ScenarioError, load_scenario
+
+    scenario = None
+    base = BusConfig()
+    if getattr(args, "scenario", None):
+        try:
+            scenario = load_scenario(args.scenario)
+        except ScenarioError as exc:
+            raise ToolError(str(exc)) from None
+        base = scenario.bus
+    interface = args.interface or base.interface
+    channel = args.channel or base.channel
+    options = dict(base.options)
+    if args.host is not None:
+        options["host"] = args.host
+    if args.port is not None:
+        options["port"] = args.port
+    for item in args.bus_option or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ToolError(f"--bus-option {item!r}: expected KEY=VALUE")
+        options[key.strip()] = _cast(value)
+    return BusConfig(interface=interface, channel=channel, options=options), scenario
+
+
+def channel_name(cfg) -> str:
+    """The channel name the tools print and log (candump's interface column)."""
+    name = str(cfg.channel) if cfg.channel is not None else DEFAULT_CHANNEL
+    return "_".join(name.split()) or DEFAULT_CHANNEL
+
+
+def open_bus(cfg, timeout: float = 5.0, **overrides):
+    """Open through the project's bus factory; BusUnavailable becomes a one-line ToolError (exit 1)."""
+    from bus.factory import BusUnavailable, open_bus as factory_open
+
+    try:
+        return factory_open(cfg, timeout=timeout, **overrides)
+    except BusUnavailable as exc:
+        raise ToolError(str(exc).strip().splitlines()[0] if str(exc).strip() else "bus unavailable", code=1) from None
+
+
+def describe(cfg) -> str:
+    """Where the bus is, for the tools' one-line banner: ``vcan0 (hub 127.0.0.1:29536)``."""
+    if cfg.interface in ("hub", "socketcand"):
+        host = cfg.options.get("host", "127.0.0.1")
+        port = cfg.options.get("port", DEFAULT_PORT)
+        return f"{channel_name(cfg)} ({cfg.interface} {host}:{port})"
+    return f"{channel_name(cfg)} (interface {cfg.interface})"
+
+
+def banner(tool: str, text: str) -> None:
+    """One line on stderr once the bus is open (like tcpdump's "listening on ..."); stdout stays clean."""
+    print(f"ecu-sim {tool}: {text}", file=sys.stderr, flush=True)
+
+
+def bus_lost_types() -> tuple[type[BaseException], ...]:
+    """Exceptions meaning the bus went away under a tool: the factory's BusLost and any can.CanError."""
+    import can
+
+    try:
+        from bus.factory import BusLost
+    except ImportError:  # pragma: no cover - only before the factory exists
+        return (can.CanError,)
+    return (BusLost, can.CanError)
+
+
+def one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text[:300] if text else type(exc).__name__
+
+
+class StopSignals:
+    """Context manager: SIGINT/SIGTERM (and SIGHUP) set :attr:`event` instead of killing the tool.
+
+    Only installed from the main thread; elsewhere it is a plain event.
+    """
+
+    SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP")) if s is not None)
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum: int | None = None
+        self._old: dict[int, object] = {}
+
+    def _handler(self, signum, frame) -> None:
+        self.signum = signum
+        self.event.set()
+
+    def __enter__(self) -> "StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old.clear()
+
+
+def shutdown_quietly(bus) -> None:
+    """``bus.shutdown()``, ignoring errors from a bus that is already gone."""
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001 - the bus may have died under us; nothing left to do
+        pass
+
+
+def stdout_gone() -> int:
+    """The reader of our stdout went away (``ecu-sim dump | head``): silence stdout, exit 141 like SIGPIPE."""
+    import os
+
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except OSError:
+        pass
+    return 141
+
+
+def report_error(tool: str, message: str) -> None:
+    print(f"ecu-sim {tool}: error: {message}", file=sys.stderr, flush=True)

@@ -1,0 +1,455 @@
+"""The one bus factory: every node and tool of the project opens its python-can bus here.
+
+:func:`open_bus` builds a ``can.BusABC`` from the scenario's ``bus:`` section. ``interface: hub``
+(the default, and ``socketcand``) gives a :class:`HubBus`: python-can's socketcand client
+protocol, made safe for the project (DESIGN section 2):
+
+- the hub's reachability is checked with a bounded connect loop, so a missing hub raises
+  :class:`BusUnavailable` (one line) within ``timeout`` instead of a 10 s busy loop;
+- the handshake tolerates frames coalesced with ``< ok >``, has a deadline, and is retried;
+  after it the bus sends ``< echo >`` so the hub may start sending frames at once;
+- the receive path parses complete ``< ... >`` tokens from large reads, keeps partial tails,
+  skips unparseable tokens (debug log), and raises :class:`BusLost` when the hub closes the
+  connection, instead of spinning; ``send`` raises :class:`BusLost` too;
+- the stock client's per-read "Got incomplete message" WARNING is filtered out.
+
+Any other interface name goes to ``can.Bus(interface=..., channel=..., **options)`` unchanged.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import re
+import select
+import socket
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+import can
+from can.interfaces.socketcand import SocketCanDaemonBus
+
+from bus.hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT
+
+if TYPE_CHECKING:
+    from ecusim.scenario import BusConfig
+
+log = logging.getLogger(__name__)
+
+HUB_INTERFACES = ("hub", "socketcand")
+STOCK_LOGGER = "can.interfaces.socketcand.socketcand"
+RECV_SIZE = 1 << 16
+MIN_ATTEMPT = 0.05  # s: the least time left worth another connect + handshake
+MAX_TAIL = 4096  # bytes of an unterminated token kept before it is discarded as garbage
+_FLAGS = socket.MSG_DONTWAIT | getattr(socket, "MSG_NOSIGNAL", 0)
+_GONE = select.POLLHUP | select.POLLERR | getattr(select, "POLLRDHUP", 0)
+_FRAME_RE = re.compile(r"<\s*frame\s+([0-9A-Fa-f]{1,8})\s+(\d+(?:\.\d*)?)\s+([0-9A-Fa-f ]*?)\s*>")
+
+
+class BusUnavailable(can.CanInitializationError):
+    """The bus cannot be opened (no hub listening, handshake failed); the message is one line."""
+
+
+class BusLost(can.CanOperationError):
+    """The hub closed the connection (it stopped or died): the node should exit."""
+
+
+class FrameParser:
+    """Incremental parser of the ``< frame ID SEC.USEC DATA >`` tokens a socketcand server sends."""
+
+    def __init__(self, channel: str | None = None):
+        self.channel = channel
+        self.skipped = 0  # tokens that were not frames (< ok >, < echo >, garbage)
+        self._tail = ""
+        self._ids: dict[str, tuple[int, bool]] = {}
+
+    def feed(self, chunk: bytes) -> list[can.Message]:
+        text = chunk.decode("latin-1")
+        if self._tail:
+            text = self._tail + text
+        end = text.rfind(">")
+        if end < 0:
+            self._tail = self._keep(text)
+            return []
+        self._tail = self._keep(text[end + 1:])
+        body = text[:end + 1] if end + 1 < len(text) else text
+        try:
+            out = self._fast(body)
+        except ValueError:  # e.g. an odd number of hex digits
+            out = None
+        if out is None:  # not only well-formed frames of the hub's format: token by token
+            out = self._lenient(body)
+            tokens = body.count(">")
+            if tokens != len(out):
+                self.skipped += tokens - len(out)
+                if log.isEnabledFor(logging.DEBUG):
+                    log.debug("skipped %d non-frame token(s) in %r", tokens - len(out), body[:200])
+        return out
+
+    def _fast(self, body: str) -> list[can.Message] | None:
+        """Frames exactly as the hub writes them (``< frame ID SEC.USEC HEX >`` back to back), else None.
+
+        The hot path of every node (it bounds the lockstep benchmark): one ``str.split``, IDs
+        from a small cache, the shared timestamp converted once per run of equal stamps, and
+        messages built by :func:`_build`.
+        """
+        parts = body.split(" ")
+        n = len(parts) // 5
+        if (len(parts) != 5 * n + 1 or parts[0] != "<" or parts[-1] != ">"
+                or parts[1::5].count("frame") != n or parts[5:-1:5].count("><") != n - 1):
+            return None
+        ch, ids, build = self.channel, self._ids, _build
+        if len(ids) > 4096:
+            ids.clear()
+        out: list[can.Message] = []
+        append = out.append
+        last, stamp = None, 0.0
+        for cid, ts, data in zip(parts[2::5], parts[3::5], parts[4::5]):
+            if ts != last:
+                stamp, last = float(ts), ts
+            key = ids.get(cid)
+            if key is None:
+                if not (0 < len(cid) <= 8) or cid.strip(_HEXCHARS):
+                    raise ValueError(cid)
+                key = ids[cid] = (int(cid, 16), len(cid) != 3)
+            append(build(stamp, key[0], key[1], ch, data))
+        return out
+
+    def _lenient(self, body: str) -> list[can.Message]:
+        out = []
+        for cid, ts, data in _FRAME_RE.findall(body):
+            try:
+                out.append(can.Message(timestamp=float(ts), arbitration_id=int(cid, 16), is_extended_id=len(cid) != 3,
+                                       data=bytearray.fromhex(data), channel=self.channel))
+            except ValueError:
+                pass
+        return out
+
+    def _keep(self, tail: str) -> str:
+        if len(tail) > MAX_TAIL:
+            log.debug("discarding %d bytes without '>'", len(tail))
+            self.skipped += 1
+            return ""
+        return tail
+
+
+_HEXCHARS = "0123456789abcdefABCDEF"
+_MESSAGE_SLOTS = {"__weakref__", "arbitration_id", "bitrate_switch", "channel", "data", "dlc",
+                  "error_state_indicator", "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame",
+                  "is_rx", "timestamp"}
+
+
+def _build_direct(stamp: float, arb: int, ext: bool, channel, hexdata: str) -> can.Message:
+    # can.Message.__init__ with check=False only assigns these slots; doing it here is ~2x faster
+    m = _new(_Message)
+    m.timestamp, m.arbitration_id, m.is_extended_id, m.channel = stamp, arb, ext, channel
+    m.is_remote_frame = m.is_error_frame = m.is_fd = m.bitrate_switch = m.error_state_indicator = False
+    m.is_rx = True
+    m.data = data = bytearray.fromhex(hexdata)
+    m.dlc = len(data)
+    return m
+
+
+def _build_plain(stamp: float, arb: int, ext: bool, channel, hexdata: str) -> can.Message:
+    return can.Message(timestamp=stamp, arbitration_id=arb, is_extended_id=ext, channel=channel,
+                       data=bytearray.fromhex(hexdata))
+
+
+_new, _Message = object.__new__, can.Message
+# the direct build only while can.Message has exactly the slots it fills (python-can 4.x)
+_build = _build_direct if set(getattr(can.Message, "__slots__", ())) == _MESSAGE_SLOTS else _build_plain
+
+
+def _send_line(msg: can.Message) -> bytes:
+    data = msg.data
+    if msg.dlc < len(data):
+        data = data[:msg.dlc]
+    if len(data) > 8:
+        raise ValueError("the socketcand hub carries classic CAN frames (at most 8 data bytes)")
+    if msg.is_extended_id:
+        return b"< send %08X %d %s >" % (msg.arbitration_id & 0x1FFFFFFF, len(data), data.hex(" ").encode())
+    return b"< send %03X %d %s >" % (msg.arbitration_id & 0x7FF, len(data), data.hex(" ").encode())
+
+
+class _HandshakeError(Exception):
+    pass
+
+
+def _reason(exc: BaseException) -> str:
+    if isinstance(exc, _HandshakeError):
+        return f"handshake failed: {exc}"
+    if isinstance(exc, (socket.timeout, TimeoutError)):
+        return "timed out"
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror.lower()
+    return str(exc) or type(exc).__name__
+
+
+def _handshake(sock: socket.socket, channel: str, deadline: float) -> bytes:
+    """hi / open / rawmode on a connected socket; returns bytes read past the last ``< ok >``."""
+    buf = b""
+
+    def expect(want: str) -> None:
+        nonlocal buf
+        while b">" not in buf:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise _HandshakeError(f"timed out waiting for '{want}'")
+            sock.settimeout(remaining)
+            try:
+                data = sock.recv(4096)
+            except socket.timeout:
+                raise _HandshakeError(f"timed out waiting for '{want}'") from None
+            if not data:
+                raise _HandshakeError(f"connection closed before '{want}'")
+            buf += data
+            if len(buf) > MAX_TAIL:
+                raise _HandshakeError(f"no '{want}' in {len(buf)} bytes")
+        token, _, buf = buf.partition(b">")
+        got = " ".join((token + b">").decode("latin-1").split())
+        if got != want:
+            raise _HandshakeError(f"expected '{want}', got '{got[:60]}'")
+
+    expect("< hi >")
+    sock.sendall(f"< open {channel} >".encode("ascii"))
+    expect("< ok >")
+    sock.sendall(b"< rawmode >")
+    expect("< ok >")
+    sock.sendall(b"< echo >")  # tells the hub our < ok >s are read: frames may follow at once
+    sock.settimeout(None)
+    return buf
+
+
+def connect_hub(host: str, port: int, channel: str, timeout: float) -> tuple[socket.socket, bytes]:
+    """Connect and handshake, retrying with backoff until ``timeout``; BusUnavailable after."""
+    deadline = time.monotonic() + timeout
+    delay = 0.02
+    while True:
+        remaining = deadline - time.monotonic()
+        sock = None
+        try:
+            sock = socket.create_connection((host, port), timeout=max(0.05, min(1.0, remaining)))
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            return sock, _handshake(sock, channel, deadline)
+        except (OSError, _HandshakeError) as exc:
+            if sock is not None:
+                sock.close()
+            reason = _reason(exc)
+        remaining = deadline - time.monotonic()
+        if remaining < MIN_ATTEMPT:  # no time left for a fair attempt: report the last failure
+            raise BusUnavailable(f"cannot reach the bus: socketcand hub at {host}:{port} ({reason})")
+        log.debug("hub %s:%d not ready (%s): retrying", host, port, reason)
+        time.sleep(min(delay, remaining - MIN_ATTEMPT))
+        delay = min(delay * 2, 0.25)
+
+
+class HubBus(SocketCanDaemonBus):
+    """python-can bus over the socketcand protocol, with the factory's fixes (module docstring).
+
+    A subclass of the stock ``SocketCanDaemonBus`` (``isinstance`` checks hold) that replaces
+    its connection, handshake, receive and send paths; it is a plain ``can.BusABC`` otherwise
+    (filters, iteration, ``can.Notifier``).
+    """
+
+    def __init__(self, channel: str = DEFAULT_CHANNEL, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+                 tcp_tune: bool = True, can_filters=None, *, timeout: float = 5.0, **kwargs: Any):
+        if not channel or any(c.isspace() or c in "<>" for c in channel):
+            raise ValueError(f"invalid socketcand channel name {channel!r}")
+        self._sock, leftover = connect_hub(host, int(port), channel, timeout)
+        if not tcp_tune:
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 0)
+        fd = self._sock.fileno()
+        self._poll = select.poll()  # receive side (one poll object per thread: poll() is not reentrant)
+        self._poll.register(fd, select.POLLIN | _GONE)
+        self._gone_poll = select.poll()  # send side, under _send_lock: reports only a closed peer
+        self._gone_poll.register(fd, _GONE)
+        self._send_lock = threading.Lock()
+        self._parser = FrameParser(channel)
+        self._pending: collections.deque[can.Message] = collections.deque(self._parser.feed(leftover))
+        self._lost: str | None = None
+        self.channel = channel
+        self.channel_info = f"socketcand hub {channel}@{host}:{port}"
+        can.BusABC.__init__(self, channel=channel, can_filters=can_filters, **kwargs)
+
+    # -- receive
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """``BusABC.recv``, with a shortcut for frames already parsed when no filter is set."""
+        if self._pending and self._filters is None:
+            return self._pending.popleft()
+        return can.BusABC.recv(self, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        pending = self._pending
+        if pending:
+            return pending.popleft(), False
+        if self._lost:
+            raise BusLost(self._lost)
+        sock = self._sock
+        deadline = None
+        while True:
+            try:
+                chunk = sock.recv(RECV_SIZE, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                chunk = None
+            except OSError as exc:
+                raise self._lose(exc) from None
+            if chunk is not None:
+                if not chunk:
+                    raise self._lose(None)
+                msgs = self._parser.feed(chunk)
+                if msgs:
+                    if len(msgs) > 1:
+                        pending.extend(msgs[1:])
+                    return msgs[0], False
+                continue
+            if timeout is None:
+                wait_ms = None
+            else:
+                if deadline is None:
+                    deadline = time.monotonic() + timeout
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None, False
+                wait_ms = remaining * 1000.0
+            if not self._poll.poll(wait_ms) and wait_ms is not None:
+                if time.monotonic() >= deadline:  # type: ignore[operator]
+                    return None, False
+
+    def _lose(self, exc: BaseException | None) -> can.CanOperationError:
+        if self._is_shutdown:
+            return can.CanOperationError("the bus is shut down")
+        why = "the hub closed the connection" if exc is None else f"connection to the hub lost: {_reason(exc)}"
+        self._lost = f"{why} ({self.channel_info})"
+        log.info("%s", self._lost)
+        return BusLost(self._lost)
+
+    # -- send
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send one classic CAN frame; BusLost if the hub is gone, CanOperationError on timeout."""
+        if self._lost:
+            raise BusLost(self._lost)
+        self._sendall(_send_line(msg), timeout)
+
+    def send_many(self, msgs, timeout: float | None = None) -> None:
+        """Send several frames in one write (one TCP segment): the hub and every receiver then
+        handle them in one go. Same order and semantics as calling :meth:`send` for each."""
+        if self._lost:
+            raise BusLost(self._lost)
+        self._sendall(b"".join([_send_line(m) for m in msgs]), timeout)
+
+    def _sendall(self, buf: bytes, timeout: float | None) -> None:
+        with self._send_lock:
+            try:
+                if self._gone_poll.poll(0):  # the hub closed: the kernel would accept one more write
+                    raise self._lose(None)
+                sent = self._sock.send(buf, _FLAGS)
+            except BlockingIOError:
+                sent = 0
+            except OSError as exc:
+                raise self._lose(exc) from None
+            if sent != len(buf):
+                self._send_slow(memoryview(buf)[sent:], timeout, started=sent > 0)
+
+    def _send_slow(self, view: memoryview, timeout: float | None, started: bool) -> None:
+        """The socket buffer is full: wait for room (a line once begun is finished, 1 s grace)."""
+        sock = self._sock
+        deadline = None if timeout is None else time.monotonic() + timeout
+        out = select.poll()
+        out.register(sock.fileno(), select.POLLOUT)
+        while view:
+            if deadline is not None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    if not started:
+                        raise can.CanOperationError("send timed out: the hub is not reading")
+                    deadline, started = time.monotonic() + 1.0, False
+                    continue
+                out.poll(remaining * 1000.0)
+            else:
+                out.poll()
+            try:
+                n = sock.send(view, _FLAGS)
+            except BlockingIOError:
+                continue
+            except OSError as exc:
+                raise self._lose(exc) from None
+            view = view[n:]
+            started = True
+
+    def fileno(self) -> int:
+        # Not offered: messages may wait in the parser's buffer while the socket is not readable,
+        # so an event loop watching the fd would stall (can.Notifier falls back to a thread).
+        raise NotImplementedError("HubBus buffers frames; use recv() or a threaded can.Notifier")
+
+    def shutdown(self) -> None:
+        """Close gracefully: FIN, then read (and discard) until the hub closes, at most 0.5 s.
+
+        Closing a socket with unread input makes the kernel send a RST, and the hub would lose
+        the last frames this bus sent; draining first avoids that.
+        """
+        if self._is_shutdown:
+            return
+        can.BusABC.shutdown(self)
+        sock = self._sock
+        try:
+            if not self._lost:
+                sock.shutdown(socket.SHUT_WR)
+                deadline = time.monotonic() + 0.5
+                while (left := deadline - time.monotonic()) > 0:
+                    sock.settimeout(left)
+                    if not sock.recv(RECV_SIZE):
+                        break
+        except OSError:
+            pass
+        finally:
+            sock.close()
+
+    # stock helpers that would touch the parent's private socket
+    def _tcp_send(self, msg: str) -> None:
+        self._sendall(msg.encode("ascii"), None)
+
+    def _expect_msg(self, msg) -> None:  # pragma: no cover - the handshake is ours
+        raise NotImplementedError
+
+
+class _DropIncompleteWarnings(logging.Filter):
+    """Drops the stock socketcand client's per-read "Got incomplete message" WARNING."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Got incomplete message")
+
+
+def quiet_stock_client() -> None:
+    """Silence the stock socketcand client's per-read warning (that logger and message only)."""
+    logger = logging.getLogger(STOCK_LOGGER)
+    if not any(isinstance(f, _DropIncompleteWarnings) for f in logger.filters):
+        logger.addFilter(_DropIncompleteWarnings())
+
+
+def open_bus(cfg: "BusConfig | None" = None, *, timeout: float = 5.0, **overrides: Any) -> can.BusABC:
+    """Open the bus the scenario's ``bus:`` section names; ``overrides`` win over its options.
+
+    ``interface: hub`` (default) / ``socketcand``: a :class:`HubBus` to ``options.host``
+    (127.0.0.1) : ``options.port`` (29536), channel ``channel`` or ``vcan0``. Anything else:
+    ``can.Bus(interface=..., channel=..., **options)``. Raises :class:`BusUnavailable` (one
+    line) if the bus cannot be opened, within ``timeout`` seconds for the hub.
+    """
+    if cfg is None:
+        from ecusim.scenario import BusConfig
+
+        cfg = BusConfig()
+    options = {**cfg.options, **overrides}
+    interface = options.pop("interface", None) or cfg.interface
+    channel = options.pop("channel", None) or cfg.channel
+    if interface in HUB_INTERFACES:
+        quiet_stock_client()
+        options.setdefault("tcp_tune", True)
+        return HubBus(channel=channel or DEFAULT_CHANNEL, timeout=timeout, **options)
+    if channel is not None:
+        options["channel"] = channel
+    try:
+        return can.Bus(interface=interface, **options)
+    except (can.CanError, OSError, ImportError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise BusUnavailable(f"cannot open the bus: interface {interface!r}, channel {channel!r}: {first}") from None
