@@ -24,6 +24,7 @@ class ChannelCore:
         msg = codec.message
         self.id_sync = msg("SIM_Sync").frame_id
         self.id_bsm = {msg(f"V2V_BSM_{j}").frame_id: j for j in range(followers + 1)}
+        self.listen = [self.id_sync, *self.id_bsm]  # the frames this node reads (bus filters)
         self.rx_ids = [msg(f"V2V_Rx_{s}_{d}").frame_id for s, d in channel.links]
         self.bsm: dict[int, tuple[bytes, float]] = {}  # the open step's BSMs: sender -> (payload, position)
         self.leader_next: tuple[bytes, float] | None = None

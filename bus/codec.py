@@ -18,7 +18,7 @@ from typing import Callable, Mapping
 
 import can
 import cantools
-from cantools.autosar import apply_profile2_crc, check_profile2_crc
+from crccheck.crc import Crc8Autosar
 from cantools.database.can import Database, Message
 from cantools.database.conversion import LinearConversion
 
@@ -37,6 +37,23 @@ class UnknownMessage(KeyError):
 
 class E2EError(CodecError):
     """Misuse of end-to-end protection (e.g. no counter for a protected message)."""
+
+
+# AUTOSAR E2E profile 2 as cantools.autosar computes it for an integer data ID
+# (compute_profile2_crc: CRC-8/AUTOSAR over payload[1:] followed by the data ID), table-driven:
+# crccheck's Crc8Autosar works bit by bit (~9 us a frame), and every node checks or applies it on
+# its hot path. The table comes from crccheck itself: T[x] = the register after byte x from 0
+# (its calc() with initvalue 0, less the final XOR 0xFF). tests/test_codec.py checks the result
+# against cantools.autosar for many payloads and every data ID.
+_CRC_TABLE = bytes(Crc8Autosar.calc(bytes([x]), initvalue=0) ^ 0xFF for x in range(256))
+
+
+def profile2_crc(payload: bytes, data_id: int) -> int:
+    """cantools.autosar.compute_profile2_crc(payload, data_id), fast."""
+    t, r = _CRC_TABLE, 0xFF
+    for b in payload[1:]:
+        r = t[r ^ b]
+    return t[r ^ data_id] ^ 0xFF
 
 
 @dataclass(frozen=True)
@@ -130,9 +147,10 @@ class Codec:
         unknown = set(values) - set(data) - {CRC, COUNTER}
         if unknown:
             raise CodecError(f"{name}: unknown signal(s) {sorted(unknown)}")
-        payload = message.encode(data, scaling=True, strict=True)
+        # strict range checks are done above (saturation) and every signal is present
+        payload = message.encode(data, scaling=True, strict=False)
         if data_id is not None:
-            payload = bytes(apply_profile2_crc(payload, data_id))
+            payload = bytes([profile2_crc(payload, data_id)]) + payload[1:]
         return payload
 
     def encode(self, name: str, values: Mapping[str, float], counter: int | None = None) -> can.Message:
@@ -161,9 +179,10 @@ class Codec:
         if len(data) != message.length:
             raise CodecError(f"{message.name}: expected {message.length} data bytes, got {len(data)}")
         raw = message.decode(data, decode_choices=decode_choices, scaling=True)
-        signals = {k: (str(v) if not isinstance(v, (int, float)) else v) for k, v in raw.items()}
+        signals = {k: (str(v) if not isinstance(v, (int, float)) else v) for k, v in raw.items()} \
+            if decode_choices else raw
         data_id = self._data_ids[message.name]
-        e2e_ok = None if data_id is None else bool(check_profile2_crc(data, data_id))
+        e2e_ok = None if data_id is None else profile2_crc(data, data_id) == data[0]
         counter = signals.get(COUNTER)
         return Decoded(message.name, signals, None if counter is None else int(counter), e2e_ok)
 

@@ -60,6 +60,8 @@ class FrameParser:
 
     def __init__(self, channel: str | None = None):
         self.channel = channel
+        #: None = every frame; else the (arbitration_id, is_extended) pairs to build, others are skipped
+        self.accept: set[tuple[int, bool]] | None = None
         self.skipped = 0  # tokens that were not frames (< ok >, < echo >, garbage)
         self._tail = ""
         self._ids: dict[str, tuple[int, bool]] = {}
@@ -99,7 +101,7 @@ class FrameParser:
         if (len(parts) != 5 * n + 1 or parts[0] != "<" or parts[-1] != ">"
                 or parts[1::5].count("frame") != n or parts[5:-1:5].count("><") != n - 1):
             return None
-        ch, ids, build = self.channel, self._ids, _build
+        ch, ids, build, accept = self.channel, self._ids, _build, self.accept
         if len(ids) > 4096:
             ids.clear()
         out: list[can.Message] = []
@@ -113,14 +115,20 @@ class FrameParser:
                 if not (0 < len(cid) <= 8) or cid.strip(_HEXCHARS):
                     raise ValueError(cid)
                 key = ids[cid] = (int(cid, 16), len(cid) != 3)
+            if accept is not None and key not in accept:
+                continue
             append(build(stamp, key[0], key[1], ch, data))
         return out
 
     def _lenient(self, body: str) -> list[can.Message]:
         out = []
+        accept = self.accept
         for cid, ts, data in _FRAME_RE.findall(body):
             try:
-                out.append(can.Message(timestamp=float(ts), arbitration_id=int(cid, 16), is_extended_id=len(cid) != 3,
+                key = (int(cid, 16), len(cid) != 3)
+                if accept is not None and key not in accept:
+                    continue
+                out.append(can.Message(timestamp=float(ts), arbitration_id=key[0], is_extended_id=key[1],
                                        data=bytearray.fromhex(data), channel=self.channel))
             except ValueError:
                 pass
@@ -244,6 +252,21 @@ def connect_hub(host: str, port: int, channel: str, timeout: float) -> tuple[soc
         delay = min(delay * 2, 0.25)
 
 
+def _exact_ids(filters) -> set[tuple[int, bool]] | None:
+    """The (id, extended) pairs that python-can filters select, if every filter is an exact ID
+    (mask covering the whole ID and the extended flag given); else None (filter in Python)."""
+    if not filters:
+        return None
+    ids = set()
+    for f in filters:
+        ext = f.get("extended")
+        full = 0x1FFFFFFF if ext else 0x7FF
+        if ext is None or f.get("can_mask", 0) & full != full:
+            return None
+        ids.add((f["can_id"] & full, bool(ext)))
+    return ids
+
+
 class HubBus(SocketCanDaemonBus):
     """python-can bus over the socketcand protocol, with the factory's fixes (module docstring).
 
@@ -253,7 +276,10 @@ class HubBus(SocketCanDaemonBus):
     """
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-                 tcp_tune: bool = True, can_filters=None, *, timeout: float = 5.0, **kwargs: Any):
+                 tcp_tune: bool = True, can_filters=None, *, timeout: float = 5.0, hub_filters: bool = False,
+                 **kwargs: Any):
+        """``hub_filters``: the server is the project's hub, which filters by ID for us (exact-ID
+        filters are sent as ``< rawfilter ... >``); a stock socketcand server is never sent it."""
         if not channel or any(c.isspace() or c in "<>" for c in channel):
             raise ValueError(f"invalid socketcand channel name {channel!r}")
         self._sock, leftover = connect_hub(host, int(port), channel, timeout)
@@ -266,6 +292,8 @@ class HubBus(SocketCanDaemonBus):
         self._gone_poll.register(fd, _GONE)
         self._send_lock = threading.Lock()
         self._parser = FrameParser(channel)
+        self._filtered = False
+        self._hub_filters, self._sent_filter = hub_filters, False
         self._pending: collections.deque[can.Message] = collections.deque(self._parser.feed(leftover))
         self._lost: str | None = None
         self.channel = channel
@@ -273,6 +301,20 @@ class HubBus(SocketCanDaemonBus):
         can.BusABC.__init__(self, channel=channel, can_filters=can_filters, **kwargs)
 
     # -- receive
+    def _apply_filters(self, filters) -> None:
+        """Filters that name exact IDs are applied in the parser, before a message is built (as the
+        kernel does for SocketCAN): a node that listens to a few IDs of a busy bus parses little."""
+        accept = self._parser.accept = _exact_ids(filters)
+        self._filtered = accept is not None
+        if self._hub_filters and (accept is not None or self._sent_filter):
+            # our hub's extension: it then sends this client only these IDs (fewer wake-ups)
+            ids = " ".join(f"{i:08X}" if ext else f"{i:03X}" for i, ext in sorted(accept or ()))
+            self._sendall(f"< rawfilter {ids} >".encode("ascii") if ids else b"< rawfilter >", None)
+            self._sent_filter = accept is not None
+        if accept is not None and self._pending:  # frames parsed before the filter was set
+            self._pending = collections.deque(
+                m for m in self._pending if (m.arbitration_id, m.is_extended_id) in accept)
+
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """``BusABC.recv``, with a shortcut for frames already parsed when no filter is set."""
         if self._pending and self._filters is None:
@@ -282,7 +324,7 @@ class HubBus(SocketCanDaemonBus):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         pending = self._pending
         if pending:
-            return pending.popleft(), False
+            return pending.popleft(), self._filtered
         if self._lost:
             raise BusLost(self._lost)
         sock = self._sock
@@ -301,7 +343,7 @@ class HubBus(SocketCanDaemonBus):
                 if msgs:
                     if len(msgs) > 1:
                         pending.extend(msgs[1:])
-                    return msgs[0], False
+                    return msgs[0], self._filtered
                 continue
             if timeout is None:
                 wait_ms = None
@@ -445,7 +487,7 @@ def open_bus(cfg: "BusConfig | None" = None, *, timeout: float = 5.0, **override
     if interface in HUB_INTERFACES:
         quiet_stock_client()
         options.setdefault("tcp_tune", True)
-        return HubBus(channel=channel or DEFAULT_CHANNEL, timeout=timeout, **options)
+        return HubBus(channel=channel or DEFAULT_CHANNEL, timeout=timeout, hub_filters=interface == "hub", **options)
     if channel is not None:
         options["channel"] = channel
     try:

@@ -163,7 +163,8 @@ class _Channel:
     def __init__(self, name: str):
         self.name = name
         self.receivers: list[_Client] = []  # copy-on-write: safe to iterate while clients leave
-        self.batch: list[tuple[_Client, bytes, int]] = []  # (sender, lines, n) since the last flush
+        # (sender, joined lines, n, lines, normalised IDs) since the last flush
+        self.batch: list[tuple[_Client, bytes, int, list[bytes], list[bytes]]] = []
         self.dirty = False
         self.frames = self.bytes = self.dropped = self.clients = self.clients_total = 0
         self.ids: dict[bytes, list[int]] = {}
@@ -227,6 +228,8 @@ class _Client(asyncio.BufferedProtocol):
         self.streak = 0
         self.frames_in = self.frames_out = self.dropped = self.malformed = 0
         self.kicked = False
+        #: None = every frame; else the normalised IDs this client asked for (``< rawfilter ... >``)
+        self.accept: frozenset[bytes] | None = None
 
     # -- asyncio callbacks
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -278,6 +281,7 @@ class _Client(asyncio.BufferedProtocol):
             self.make_ready()  # it read its < ok >: it has sent something since
         ch = self.channel
         lines: list[bytes] = []
+        ids: list[bytes] = []
         stamp = b"%.6f" % time.time()
         nbytes = 0
         for tok in tokens:
@@ -288,6 +292,7 @@ class _Client(asyncio.BufferedProtocol):
                 if frame is not None:  # the hot path, inlined
                     idnorm, dlc, hexdata = frame
                     lines.append(b"< frame %s %s %s >" % (idnorm, stamp, hexdata))
+                    ids.append(idnorm)
                     nbytes += dlc
                     st = ch.ids.get(idnorm)
                     if st is None:
@@ -296,7 +301,7 @@ class _Client(asyncio.BufferedProtocol):
                     st[1] += dlc
                     self.streak = 0
                     continue
-            self._slow(tok, lines, stamp)
+            self._slow(tok, lines, stamp, ids)
             if self.closing:
                 break
             ch = self.channel
@@ -305,15 +310,15 @@ class _Client(asyncio.BufferedProtocol):
             self.frames_in += n
             ch.frames += n  # type: ignore[union-attr]
             ch.bytes += nbytes  # type: ignore[union-attr]
-            self.hub._enqueue(ch, self, b"".join(lines), n)  # type: ignore[arg-type]
+            self.hub._enqueue(ch, self, b"".join(lines), n, lines, ids)  # type: ignore[arg-type]
 
     # -- everything but a well-formed send
-    def _slow(self, tok: bytes, lines: list[bytes], stamp: bytes) -> None:
+    def _slow(self, tok: bytes, lines: list[bytes], stamp: bytes, ids: list[bytes]) -> None:
         while True:
             if len(tok) > MAX_LINE:
                 self._bad("oversized line")
                 return
-            if self._command(tok.split(), lines, stamp):
+            if self._command(tok.split(), lines, stamp, ids):
                 self.streak = 0
                 return
             i = tok.rfind(b"<")
@@ -325,7 +330,7 @@ class _Client(asyncio.BufferedProtocol):
                 return
             tok = tok[i:]
 
-    def _command(self, parts: list[bytes], lines: list[bytes], stamp: bytes) -> bool:
+    def _command(self, parts: list[bytes], lines: list[bytes], stamp: bytes, ids: list[bytes]) -> bool:
         if len(parts) < 2 or parts[0] != b"<":
             return False
         cmd, n = parts[1], len(parts)
@@ -335,6 +340,7 @@ class _Client(asyncio.BufferedProtocol):
                 return False
             idnorm, dlc, hexdata = frame
             lines.append(b"< frame %s %s %s >" % (idnorm, stamp, hexdata))
+            ids.append(idnorm)
             ch = self.channel
             ch.bytes += dlc
             st = ch.ids.setdefault(idnorm, [0, 0])
@@ -352,6 +358,16 @@ class _Client(asyncio.BufferedProtocol):
             self.transport.write(_OK)  # type: ignore[union-attr]
             self.hub._subscribe(self)
             self.settle_handle = self.hub._loop.call_later(self.hub.settle, self.make_ready)  # type: ignore
+        elif cmd == b"rawfilter" and self.state == _RAW:
+            # The hub's one extension of the protocol (stock clients never send it): receive only
+            # these IDs (1-3 hex digits standard, 8 extended); no ID = everything again.
+            accept = set()
+            for cid in parts[2:]:
+                norm = parse_send([b"<", b"send", cid, b"0"])
+                if norm is None:
+                    return False
+                accept.add(norm[0])
+            self.accept = frozenset(accept) if accept else None
         elif cmd == b"echo" and n == 2:
             self.transport.write(b"< echo >")  # type: ignore[union-attr]
         else:
@@ -525,8 +541,9 @@ class Hub:
         ch = c.channel
         ch.receivers = ch.receivers + [c]  # type: ignore[union-attr]
 
-    def _enqueue(self, ch: _Channel, sender: _Client, data: bytes, n: int) -> None:
-        ch.batch.append((sender, data, n))
+    def _enqueue(self, ch: _Channel, sender: _Client, data: bytes, n: int, lines: list[bytes],
+                 ids: list[bytes]) -> None:
+        ch.batch.append((sender, data, n, lines, ids))
         if not ch.dirty:
             ch.dirty = True
             self._dirty.append(ch)
@@ -540,22 +557,33 @@ class Hub:
         for ch in dirty:
             ch.dirty = False
             batch, ch.batch = ch.batch, []
-            if len(batch) == 1:
-                sender, data, n = batch[0]
-                for c in ch.receivers:
-                    if c is not sender:
-                        c.deliver(data, n)
-                continue
-            everything = b"".join([b[1] for b in batch])
-            total = sum(b[2] for b in batch)
-            senders = {b[0] for b in batch}
+            everything = total = senders = None
             for c in ch.receivers:
+                if c.accept is not None:
+                    self._deliver_filtered(c, batch)
+                    continue
+                if len(batch) == 1:
+                    if batch[0][0] is not c:
+                        c.deliver(batch[0][1], batch[0][2])
+                    continue
+                if everything is None:
+                    everything = b"".join([b[1] for b in batch])
+                    total = sum(b[2] for b in batch)
+                    senders = {b[0] for b in batch}
                 if c in senders:
                     mine = [b for b in batch if b[0] is not c]
                     if mine:
                         c.deliver(b"".join([b[1] for b in mine]), sum(b[2] for b in mine))
                 else:
                     c.deliver(everything, total)
+
+    @staticmethod
+    def _deliver_filtered(c: _Client, batch) -> None:
+        accept = c.accept
+        lines = [line for sender, _, _, ls, ids in batch if sender is not c
+                 for line, cid in zip(ls, ids) if cid in accept]
+        if lines:
+            c.deliver(b"".join(lines), len(lines))
 
 
 # ----------------------------------------------------------------------------- command line

@@ -47,6 +47,8 @@ class EcuCore:
         self.id_ego = msg(f"PLANT_Ego_{i}").frame_id
         # V2V from i-1 (hop 1) and i-2 (hop 2); vehicle 1 has only the leader ahead
         self.id_rx = {msg(f"V2V_Rx_{i - h}_{i}").frame_id: h for h in (1, 2) if i - h >= 0}
+        #: the frames this node reads (bus filters)
+        self.listen = [self.id_sync, self.id_radar, self.id_ego, *self.id_rx]
         self.q_cmd = codec.quantizer(f"ECU_AccelCmd_{i}", "AccelCmd")
         self.names = (f"V2V_BSM_{i}", f"ECU_AccelCmd_{i}", f"ECU_Status_{i}")
         self.radar: dict | None = None

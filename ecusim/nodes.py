@@ -32,14 +32,34 @@ def print_report(event: str, **fields) -> None:
     print(json.dumps({"event": event, **fields}), flush=True)
 
 
+def listen(bus, ids) -> None:
+    """Receive only these standard IDs (python-can filters; the hub bus applies them while parsing)."""
+    bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
+
+
+def sender(bus):
+    """send(frames): one write for several frames where the bus can (the hub bus), else one by one."""
+    many = getattr(bus, "send_many", None)
+    if many is not None:
+        return many
+
+    def send_each(frames) -> None:
+        for f in frames:
+            bus.send(f)
+
+    return send_each
+
+
 def _serve(bus, core, report: Report, name: str) -> int:
     """recv -> handle -> send until the end of the run."""
-    recv, send, handle = bus.recv, bus.send, core.handle
+    listen(bus, core.listen)
+    recv, send, handle = bus.recv, sender(bus), core.handle
     report("ready", node=name)
     while not core.ended:
         frame = recv(1.0)
         if frame is not None:
-            for out in handle(frame):
+            out = handle(frame)
+            if out:
                 send(out)
     report("exit", node=name, reason="end of run")
     return EXIT_OK
@@ -127,10 +147,9 @@ class StepTimeout(Exception):
 
 def _lockstep(stepper, bus, step_timeout: float, on_step) -> None:
     """Each step: send the step's frames, wait for every command and CHAN_Done, integrate."""
-    recv, send, handle = bus.recv, bus.send, stepper.handle
+    recv, send, handle = bus.recv, sender(bus), stepper.handle
     while not stepper.done:
-        for f in stepper.begin():
-            send(f)
+        send(stepper.begin())
         deadline = time.monotonic() + step_timeout
         while not stepper.complete:
             remaining = deadline - time.monotonic()
@@ -147,7 +166,7 @@ def _realtime(stepper, bus, period: float, on_step) -> list[float]:
     """Send step k at t0 + k*period on the wall clock, never wait for the nodes: at each tick
     the previous step is closed with what arrived (missing commands are deadline misses).
     Returns the jitter of every tick: how late its SIM_Sync went out, in seconds."""
-    recv, send, handle, now = bus.recv, bus.send, stepper.handle, time.monotonic
+    recv, send, handle, now = bus.recv, sender(bus), stepper.handle, time.monotonic
     jitter = []
     t0 = now() + 0.05
     for k in range(stepper.steps + 1):
@@ -160,8 +179,7 @@ def _realtime(stepper, bus, period: float, on_step) -> list[float]:
             stepper.finish()
             on_step()
         if k < stepper.steps:
-            for f in stepper.begin():
-                send(f)
+            send(stepper.begin())
             jitter.append(now() - target)
     return jitter
 
@@ -183,6 +201,7 @@ def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, repo
 
     stepper = PlantStepper(codec, sc)
     bus = open_bus(bus_cfg)
+    listen(bus, stepper.listen)
     status, error, jitter = EXIT_OK, None, []
     t0 = time.perf_counter()
     next_report = [0.0]

@@ -40,6 +40,8 @@ class PlantStepper:
         self.id_done = msg("CHAN_Done").frame_id
         self.links = loss.platoon_links(n)
         self.id_rx = {msg(f"V2V_Rx_{s}_{d}").frame_id: j for j, (s, d) in enumerate(self.links)}
+        #: the frames this node reads (bus filters)
+        self.listen = [*self.id_cmd, *self.id_status, self.id_done, *self.id_rx]
         self.rejected_cmds = 0
         self.late_cmds = 0  # real time: commands that arrived after their step closed
         self.misses = 0  # real time: (step, vehicle) commands missing at the deadline

@@ -229,3 +229,15 @@ def test_quantizer_equals_bus_round_trip(codec, name, sig):
     values += [(rng.randrange(-3000, 3000) + 0.5) * s.scale for _ in range(50)]
     for v in values:
         assert q(v) == _roundtrip(codec, name, sig, v), (name, sig, v)
+
+
+def test_fast_profile2_crc_equals_cantools_autosar():
+    from cantools.autosar import compute_profile2_crc
+
+    from bus.codec import profile2_crc
+
+    rng = random.Random(3)
+    for data_id in range(256):
+        for length in (2, 4, 8):
+            payload = bytes(rng.randrange(256) for _ in range(length))
+            assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id)

@@ -288,3 +288,48 @@ def test_only_the_stock_clients_per_read_warning_is_silenced(caplog):
     assert "Got incomplete message => waiting for more data" not in texts
     assert "Failed to connect to server: ..." in texts
     assert "Got incomplete message (not the stock client)" in texts
+
+
+def _drain(bus, seconds=1.0):
+    got, deadline = [], time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        m = bus.recv(0.05)
+        if m is not None:
+            got.append((m.arbitration_id, m.is_extended_id, bytes(m.data)))
+    return got
+
+
+def test_exact_id_filters_are_applied_by_the_hub_and_parser(hub, buses):
+    # A node that sets exact-ID filters gets only those frames; the hub is told with its
+    # < rawfilter > extension, so an unfiltered factory bus and a stock client still see all.
+    filtered = buses(hub_cfg(hub.port))
+    filtered.set_filters([{"can_id": 0x101, "can_mask": 0x7FF, "extended": False},
+                          {"can_id": 0x1ABCDEF, "can_mask": 0x1FFFFFFF, "extended": True}])
+    everything = buses(hub_cfg(hub.port))
+    stock = can.Bus(interface="socketcand", channel="vcan0", host="127.0.0.1", port=hub.port, tcp_tune=True)
+    try:
+        sender = buses(hub_cfg(hub.port))
+        time.sleep(0.3)  # let the stock client's settle time pass
+        sent = [(0x101, False, b"\x01"), (0x102, False, b"\x02"), (0x101, True, b"\x03"),
+                (0x1ABCDEF, True, b"\x04"), (0x101, False, b"")]
+        for arb, ext, data in sent:
+            sender.send(can.Message(arbitration_id=arb, is_extended_id=ext, data=data))
+        assert _drain(filtered) == [sent[0], sent[3], sent[4]]
+        assert _drain(everything) == sent
+        assert _drain(stock) == sent
+        filtered.set_filters(None)  # back to everything: the hub is told too
+        time.sleep(0.1)
+        sender.send(can.Message(arbitration_id=0x102, is_extended_id=False, data=b"\x05"))
+        assert _drain(filtered) == [(0x102, False, b"\x05")]
+    finally:
+        stock.shutdown()
+
+
+def test_mask_filters_still_work_in_python(hub, buses):
+    bus = buses(hub_cfg(hub.port), )
+    bus.set_filters([{"can_id": 0x100, "can_mask": 0x700, "extended": False}])  # not an exact ID
+    sender = buses(hub_cfg(hub.port))
+    time.sleep(0.1)
+    for arb in (0x100, 0x1FF, 0x200):
+        sender.send(can.Message(arbitration_id=arb, is_extended_id=False, data=b"\x00"))
+    assert [a for a, _, _ in _drain(bus)] == [0x100, 0x1FF]
