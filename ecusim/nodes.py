@@ -18,6 +18,7 @@ from pathlib import Path
 
 from bus.codec import Codec
 from bus.factory import BusLost, open_bus
+from ecusim.proc import Stop
 from ecusim.scenario import BusConfig, Scenario
 
 log = logging.getLogger(__name__)
@@ -25,7 +26,7 @@ log = logging.getLogger(__name__)
 Report = Callable[..., None]  # report(event, **fields)
 
 #: Exit statuses of a node process
-EXIT_OK, EXIT_ERROR, EXIT_BUS_LOST, EXIT_STEP_TIMEOUT = 0, 1, 3, 4
+EXIT_OK, EXIT_ERROR, EXIT_BUS_LOST, EXIT_STEP_TIMEOUT, EXIT_STOPPED = 0, 1, 3, 4, 143
 
 
 def print_report(event: str, **fields) -> None:
@@ -92,24 +93,60 @@ def run_channel(sc: Scenario, bus_cfg: BusConfig, codec: Codec, report: Report =
     return _run("channel", bus_cfg, lambda: ChannelCore(codec, build.channel(sc), sc.platoon.followers), report)
 
 
-def run_recorder(sc: Scenario, bus_cfg: BusConfig, codec: Codec, path: Path, report: Report = print_report) -> int:
-    """Write every frame to ``path`` (candump -L) until the end-of-run SIM_Sync."""
+def run_hub(host: str, port: int, report: Report = print_report) -> int:
+    """The hub (bus.hub.Hub) as a supervised node: reports ``ready`` with its port, serves until
+    SIGTERM, then reports its statistics."""
+    import asyncio
+    import signal
+
+    from bus.hub import Hub
+
+    async def serve() -> None:
+        hub = Hub(host, port)
+        await hub.start()
+        stop = asyncio.Event()
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+        report("ready", node="hub", port=hub.port)
+        try:
+            await stop.wait()
+        finally:
+            await hub.stop()
+            report("exit", node="hub", reason="stopped", stats=hub.stats().to_dict())
+
+    asyncio.run(serve())
+    return EXIT_OK
+
+
+def run_recorder(sc: Scenario, bus_cfg: BusConfig, codec: Codec, path: Path, report: Report = print_report,
+                 progress_every_s: float = 0.25) -> int:
+    """Write every frame to ``path`` (candump -L) until the end-of-run SIM_Sync; report the frames
+    and their bits on the wire (worst-case stuffing, bus.stats) for the live bus load."""
     from bus.recorder import Recorder
+    from bus.stats import frame_bits
     from ecu.node import END_OF_RUN
 
     end = codec.encode("SIM_Sync", {"Step": END_OF_RUN})
     end_id, end_data = end.arbitration_id, bytes(end.data)
+    bits_of = {(dlc, ext): frame_bits(dlc, ext) for dlc in range(9) for ext in (False, True)}
     bus = open_bus(bus_cfg)
     rec = Recorder(None, path, channel=bus_cfg.channel or "vcan0")
+    bits, step, next_report = 0, 0, 0.0
     try:
         report("ready", node="recorder")
-        recv, write = bus.recv, rec.write
+        recv, write, now = bus.recv, rec.write, time.monotonic
         while True:
             frame = recv(1.0)
-            if frame is not None:
-                write(frame)
-                if frame.arbitration_id == end_id and bytes(frame.data) == end_data:
+            if frame is None:
+                continue
+            write(frame)
+            bits += bits_of[(min(frame.dlc, 8), frame.is_extended_id)]
+            if frame.arbitration_id == end_id:
+                if bytes(frame.data) == end_data:
                     break
+                step = int(codec.decode(frame).signals["Step"])
+            if now() >= next_report:
+                next_report = now() + progress_every_s
+                report("bus", frames=rec.frames, bits=bits, step=step)
         report("exit", node="recorder", reason="end of run", frames=rec.frames)
         return EXIT_OK
     except BusLost as exc:
@@ -226,7 +263,13 @@ def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, repo
         status, error = EXIT_STEP_TIMEOUT, str(exc)
     except BusLost as exc:
         status, error = EXIT_BUS_LOST, f"bus lost: {exc}"
+    except Stop:
+        status, error = EXIT_STOPPED, f"stopped at step {stepper.k} (SIGTERM)"
     finally:
+        # what ran is written, also when the supervisor's SIGTERM arrives meanwhile
+        import signal
+
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
         wall = time.perf_counter() - t0
         bus.shutdown()
         result = stepper.result(wall)
@@ -242,6 +285,7 @@ def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, repo
 
             write_figures(result, folder)
         report("done", node="plant", status=status, error=error, folder=str(folder), summary=summary)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     return status
 
 

@@ -83,11 +83,9 @@ class Supervisor:
         self.timeout_s, self.start_timeout_s, self.step_timeout_s = timeout_s, start_timeout_s, step_timeout_s
         self.nodes: dict[str, Node] = {}
         self.events: list[dict] = []
-        self.hub = None
         self.progress: dict = {}
         self.plant_done: dict | None = None
         self.bus_cfg: BusConfig = sc.bus
-        self.hub_cpu_s: float | None = None
 
     # ---- processes -----------------------------------------------------------------------
 
@@ -137,49 +135,61 @@ class Supervisor:
         ev = msg.get("event")
         if ev == "ready":
             node.ready = True
+            node.last = msg
         elif ev == "progress":
             self.progress = msg
             if self.display:
                 self.display.update(msg)
+        elif ev == "bus":
+            if self.display:
+                self.display.bus(msg)
         elif ev == "done":
             self.plant_done = msg
         elif ev == "cpu":
             node.cpu_s = msg["user_s"] + msg["system_s"]
         if ev in ("exit", "crash", "done"):
-            node.last = msg
+            node.last = {**node.last, **msg}
 
     def _stop_all(self) -> None:
-        alive = [n for n in self.nodes.values() if n.proc.is_alive()]
-        for n in alive:
-            n.proc.terminate()
-        deadline = time.monotonic() + 3.0
-        for n in alive:
-            n.proc.join(max(0.0, deadline - time.monotonic()))
-        for n in alive:
-            if n.proc.is_alive():
-                n.proc.kill()
-                n.proc.join(2.0)
+        """SIGTERM every node still running (the hub last, so the others never see it vanish),
+        SIGKILL what has not ended 3 s later; record how each ended."""
+        nodes_first = [n for n in self.nodes.values() if n.name != "hub"]
+        hub = [n for n in self.nodes.values() if n.name == "hub"]
+        for group in (nodes_first, hub):
+            alive = [n for n in group if n.exitcode is None]
+            for n in alive:
+                n.proc.terminate()
+            deadline = time.monotonic() + 3.0
+            while any(n.exitcode is None for n in alive) and time.monotonic() < deadline:
+                self._pump(0.05)
+            for n in alive:
+                if n.exitcode is None:
+                    n.proc.kill()
+                    n.proc.join(2.0)
+                    n.exitcode = n.proc.exitcode
+                    self.events.append({"t_wall": self._wall(), "event": "process_exit", "node": n.name,
+                                        "pid": n.proc.pid, "exitcode": n.exitcode, "reason": "killed"})
         for n in self.nodes.values():
-            if n.exitcode is None and not n.proc.is_alive():
-                n.exitcode = n.proc.exitcode
             n.conn.close()
 
     # ---- the run -------------------------------------------------------------------------
 
     def _start_bus(self) -> None:
+        """The hub as the first forked node (no thread in this process before the forks)."""
         if self.sc.bus.interface != "hub":
             from bus.factory import open_bus
 
             open_bus(self.sc.bus, timeout=3.0).shutdown()  # a bus that is not there: one clear line
             return
-        from bus.hub import HubProcess
+        from bus.hub import check_host
 
-        port = int(self.sc.bus.options.get("port", 29536))
-        self.hub = HubProcess(host=self.sc.bus.options.get("host", "127.0.0.1"), port=port)
-        self.hub.start()
-        self.bus_cfg = nodes.bus_config(self.sc, port=self.hub.port)
-        self.events.append({"t_wall": self._wall(), "event": "bus_start", "port": self.hub.port,
-                            "pid": self.hub.pid})
+        host = self.sc.bus.options.get("host", "127.0.0.1")
+        check_host(host, allow_remote=False)
+        hub = self._spawn("hub", nodes.run_hub, host, int(self.sc.bus.options.get("port", 29536)))
+        self._wait_ready(["hub"])
+        self.bus_cfg = nodes.bus_config(self.sc, port=hub.last["port"])
+        self.events.append({"t_wall": self._wall(), "event": "bus_start", "port": hub.last["port"],
+                            "pid": hub.proc.pid})
 
     def _wait_ready(self, names: list[str]) -> None:
         deadline = time.monotonic() + self.start_timeout_s
@@ -230,10 +240,11 @@ class Supervisor:
                 if plant.exitcode != 0:
                     raise RunFailed(self._exit_text(plant))
                 # every other node ends by itself on the end-of-run SIM_Sync
+                others = [n for n in self.nodes.values() if n.name != "hub"]
                 end = time.monotonic() + 5.0
-                while any(n.exitcode is None for n in self.nodes.values()) and time.monotonic() < end:
+                while any(n.exitcode is None for n in others) and time.monotonic() < end:
                     self._pump(0.1)
-                late = [n.name for n in self.nodes.values() if n.exitcode is None]
+                late = [n.name for n in others if n.exitcode is None]
                 bad = [n for n in self.nodes.values() if n.exitcode not in (None, 0)]
                 if bad:
                     raise RunFailed(self._exit_text(bad[0]))
@@ -255,9 +266,6 @@ class Supervisor:
             if self.display:
                 self.display.stop()
             self._stop_all()
-            if self.hub is not None:
-                self.hub_cpu_s = _cpu_of(self.hub.pid)
-                self.hub.stop()
             self._finish_folder(status, reason)
         return status, reason
 
@@ -272,8 +280,11 @@ class Supervisor:
         summary["run"] = {"status": status, "reason": reason, "wall_s": self._wall(),
                           "processes": {n.name: {"pid": n.proc.pid, "exitcode": n.exitcode, "cpu_s": n.cpu_s}
                                         for n in self.nodes.values()}}
-        if self.hub_cpu_s is not None:
-            summary["run"]["processes"]["hub"] = {"pid": self.hub.pid, "cpu_s": self.hub_cpu_s}
+        hub = self.nodes.get("hub")
+        if hub is not None and "stats" in hub.last:
+            st = hub.last["stats"]
+            summary["run"]["hub"] = {k: st.get(k) for k in ("malformed", "kicked", "clients_total") if k in st}
+            summary["run"]["hub"]["dropped"] = sum(c.get("dropped", 0) for c in st.get("channels", {}).values())
         log_path = self.folder / "bus.log"
         if log_path.is_file():
             lockstep = self.sc.timing.mode == "lockstep"
@@ -281,15 +292,6 @@ class Supervisor:
             summary["bus"] = nodes.bus_summary(log_path, self.codec, sim)
         path.write_text(json.dumps(summary, indent=2) + "\n")
         self.summary = summary
-
-
-def _cpu_of(pid: int) -> float | None:
-    """User + system CPU seconds of a live process, from /proc (Linux)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
 
 
 class _Display:
@@ -301,7 +303,13 @@ class _Display:
         from rich.console import Console
         from rich.live import Live
 
+        from bus.stats import DEFAULT_BITRATE
+
         self.sc = sc
+        self.bitrate = DEFAULT_BITRATE
+        self.load: float | None = None
+        self.frames = 0
+        self._last: dict = {}
         self.console = Console(stderr=True)
         self.live = Live(self._render({}), console=self.console, refresh_per_second=8, transient=False)
 
@@ -313,12 +321,14 @@ class _Display:
         step, steps = p.get("step", 0), p.get("steps", 0)
         wall = p.get("wall", 0.0)
         rtf = (p.get("t", 0.0) / wall) if wall else 0.0
+        load = "bus load   -" if self.load is None else f"bus load {self.load:5.1f} %"
         t.add_row(Text(f"{self.sc.name}", style="bold"),
-                  f"step {step}/{steps}", f"t = {p.get('t', 0.0):7.1f} s", f"{rtf:6.1f}x real time")
+                  f"step {step}/{steps}", f"t = {p.get('t', 0.0):7.1f} s", f"{rtf:6.1f}x real time",
+                  f"{self.frames} frames", Text(load, style="red" if (self.load or 0) > 80 else ""))
         modes = Text("modes ")
         for i, m in enumerate(p.get("modes", []), start=1):
             mode = Mode(m) if m in (0, 1, 2, 3) else None
-            modes.append(f"{i}:{mode.name if mode else '?'} ", style=self.COLORS.get(mode, "white"))
+            modes.append(f"{i}:{mode.name if mode is not None else '?'} ", style=self.COLORS.get(mode, "white"))
         t.add_row(modes)
         return t
 
@@ -326,7 +336,15 @@ class _Display:
         self.live.start()
 
     def update(self, p: dict) -> None:
+        self._last = p
         self.live.update(self._render(p))
+
+    def bus(self, b: dict) -> None:
+        """The recorder's count: bus load over simulated time (the traffic of step 0..k at 100 ms)."""
+        self.frames = b["frames"]
+        sim = (b["step"] + 1) * self.sc.dt
+        self.load = 100.0 * b["bits"] / (sim * self.bitrate) if sim > 0 else None
+        self.live.update(self._render(self._last))
 
     def stop(self) -> None:
         self.live.stop()

@@ -198,3 +198,29 @@ def test_realtime_mode_paces_the_wall_clock(tmp_path, no_orphans):
     misses = [l for l in (tmp_path / "up" / "events.jsonl").read_text().splitlines() if "deadline_miss" in l]
     assert len(misses) == t["deadline_misses"] <= 3
     assert summary["steps"] == 30
+
+
+def test_ctrl_c_stops_every_process_and_keeps_what_ran(tmp_path, no_orphans):
+    sc = _scenario(tmp_path, duration=240.0)
+    out = tmp_path / "up"
+    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(sc), "--out", str(out), "--port", "0",
+                           "--no-figures", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not _processes_named("ecu-sim-plant") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        os.killpg(up.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
+        stdout, stderr = up.communicate(timeout=30)
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+            up.communicate()
+    assert up.returncode == 130
+    assert "interrupted (Ctrl-C)" in stderr and "Traceback" not in stderr and "ERROR" not in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is False and summary["run"]["status"] == 130
+    assert 0 < summary["steps"] < 2400  # the steps that ran are written
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert len(rows) == 1 + summary["steps"] * 10
