@@ -21,8 +21,7 @@ from typing import TextIO
 import can
 
 from bus.cli_common import (
-    DEFAULT_DBC, StopSignals, ToolError, add_bus_arguments, banner, bus_config, bus_lost_types, channel_name, describe,
-    one_line, open_bus, report_error, shutdown_quietly, stdout_gone,
+    DEFAULT_DBC, ToolError, add_bus_arguments, bus_config, channel_name, describe, report_error, run_on_bus,
 )
 from bus.stats import (
     DEFAULT_BITRATE, DEFAULT_THRESHOLD, STUFFING_LABEL, STUFFING_MODES, BusStats, Snapshot, dbc_bitrate,
@@ -153,23 +152,13 @@ def run(args: argparse.Namespace) -> int:
 
             codec = load_codec(args.dbc or (scenario.dbc if scenario is not None else DEFAULT_DBC))
         bitrate = args.bitrate or (dbc_bitrate(codec) if codec is not None else None) or DEFAULT_BITRATE
-        with StopSignals() as signals:
-            bus = open_bus(cfg, timeout=args.open_timeout)
-            try:
-                monitor = BusLoadMonitor(bus, sys.stdout, channel=channel_name(cfg), bitrate=bitrate,
-                                         stuffing=args.stuffing, names=codec, threshold=args.threshold,
-                                         interval=args.interval, per_id=not args.total_only)
-                banner(TOOL, f"listening on {describe(cfg)}, {bitrate} bit/s nominal")
-                try:
-                    monitor.run(signals.event, duration=args.duration, count=args.count)
-                except bus_lost_types() as exc:
-                    report_error(TOOL, one_line(exc))
-                    return 1
-                except BrokenPipeError:
-                    return stdout_gone()
-            finally:
-                shutdown_quietly(bus)
-        return 0
+        def start(bus):
+            monitor = BusLoadMonitor(bus, sys.stdout, channel=channel_name(cfg), bitrate=bitrate,
+                                     stuffing=args.stuffing, names=codec, threshold=args.threshold,
+                                     interval=args.interval, per_id=not args.total_only)
+            return lambda stop: monitor.run(stop, duration=args.duration, count=args.count)
+
+        return run_on_bus(TOOL, cfg, args.open_timeout, start, f"listening on {describe(cfg)}, {bitrate} bit/s nominal")
     except ToolError as exc:
         report_error(TOOL, str(exc))
         return exc.code

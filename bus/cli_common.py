@@ -164,3 +164,23 @@ def stdout_gone() -> int:
 
 def report_error(tool: str, message: str) -> None:
     print(f"ecu-sim {tool}: error: {message}", file=sys.stderr, flush=True)
+
+
+def run_on_bus(tool: str, cfg, open_timeout: float, start, what: str) -> int:
+    """Open the bus, ``start(bus)`` -> ``go(stop_event)``, announce ``what``, run until stopped;
+    one error line and exit 1 when the bus goes away, 141 when stdout is closed."""
+    with StopSignals() as signals:
+        bus = open_bus(cfg, timeout=open_timeout)
+        try:
+            go = start(bus)
+            banner(tool, what)
+            try:
+                go(signals.event)
+            except bus_lost_types() as exc:
+                report_error(tool, one_line(exc))
+                return 1
+            except BrokenPipeError:
+                return stdout_gone()
+        finally:
+            shutdown_quietly(bus)
+    return 0

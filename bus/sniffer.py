@@ -51,8 +51,7 @@ from typing import Iterable, TextIO
 import can
 
 from bus.cli_common import (
-    DEFAULT_DBC, StopSignals, ToolError, add_bus_arguments, banner, bus_config, bus_lost_types, channel_name, describe,
-    one_line, open_bus, report_error, shutdown_quietly, stdout_gone,
+    DEFAULT_DBC, ToolError, add_bus_arguments, bus_config, channel_name, describe, one_line, report_error, run_on_bus,
 )
 
 TOOL = "dump"
@@ -384,23 +383,13 @@ def run(args: argparse.Namespace) -> int:
             codec = load_codec(args.dbc or (scenario.dbc if scenario is not None else DEFAULT_DBC))
         selected = select_messages(codec.db, args.message, args.vehicle) if (args.message or args.vehicle) else None
         decoder = Decoder(codec) if args.decode else None
-        with StopSignals() as signals:
-            bus = open_bus(cfg, timeout=args.open_timeout)
-            try:
-                sniffer = Sniffer(bus, sys.stdout, channel=channel_name(cfg), log_format=args.log_format,
-                                  timestamps=args.timestamps, id_filter=id_filter, selected=selected,
-                                  decoder=decoder)
-                banner(TOOL, f"listening on {describe(cfg)}")
-                try:
-                    sniffer.run(signals.event, count=args.count, duration=args.duration)
-                except bus_lost_types() as exc:
-                    report_error(TOOL, one_line(exc))
-                    return 1
-                except BrokenPipeError:
-                    return stdout_gone()
-            finally:
-                shutdown_quietly(bus)
-        return 0
+        def start(bus):
+            sniffer = Sniffer(bus, sys.stdout, channel=channel_name(cfg), log_format=args.log_format,
+                              timestamps=args.timestamps, id_filter=id_filter, selected=selected,
+                              decoder=decoder)
+            return lambda stop: sniffer.run(stop, count=args.count, duration=args.duration)
+
+        return run_on_bus(TOOL, cfg, args.open_timeout, start, f"listening on {describe(cfg)}")
     except ToolError as exc:
         report_error(TOOL, str(exc))
         return exc.code

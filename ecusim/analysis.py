@@ -427,7 +427,7 @@ def format_report(result: AnalysisResult) -> str:
         ))
     widths = [max(len(x[i]) for x in [head, *lines]) for i in range(len(head))]
     fmt = "  ".join(f"{{:<{n}}}" for n in widths)
-    out = [f"String stability (head-to-tail, paper's relaxation; only w*h_d matters) and discrete stability",
+    out = ["String stability (head-to-tail, paper's relaxation; only w*h_d matters) and discrete stability",
            f"h_d = {result.h_d:g} s, T = {result.T:g} s; argmax w in rad/s; rho = spectral radius of the "
            "(gap, v, u_prev) loop",
            "", fmt.format(*head), fmt.format(*("-" * n for n in widths))]

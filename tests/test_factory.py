@@ -21,13 +21,6 @@ from ecusim.scenario import BusConfig
 
 
 @pytest.fixture
-def hub():
-    h = HubProcess().start()
-    yield h
-    h.stop()
-
-
-@pytest.fixture
 def buses():
     """``open(**options)`` -> a factory bus on the test's hub; all are shut down at teardown."""
     opened: list[can.BusABC] = []

@@ -37,13 +37,6 @@ WAIT = 10.0
 
 
 @pytest.fixture
-def hub():
-    h = HubProcess().start()
-    yield h
-    h.stop()
-
-
-@pytest.fixture
 def procs():
     """``start(target, *args)`` -> a started fork Process; all are killed and joined at teardown."""
     started: list[mp.Process] = []

@@ -2,8 +2,6 @@
 
 import logging
 import random
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path

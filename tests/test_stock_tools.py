@@ -4,7 +4,6 @@ python -m can.logger (--bus-kwargs and CAN_INTERFACE/CAN_CHANNEL/CAN_CONFIG form
 python -m can.player, cantools decode < bus.log, and cantools monitor driven headless in tmux.
 """
 
-import io
 import json
 import os
 import shutil
