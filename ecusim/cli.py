@@ -103,6 +103,9 @@ def cmd_up(args: argparse.Namespace) -> int:
             print(f"bus {name}: {ch.get('frames')} frames recorded, {ch.get('rate_hz', 0):.0f} frames/s and "
                   f"{ch.get('load_percent', 0):.1f} % load at {s['bus'].get('bitrate', 0) // 1000} kbit/s "
                   f"(over {s['bus'].get('basis')})")
+            if ch.get("overload"):
+                log.warning("bus %s: load %.1f %% is above %.0f %% of the nominal bitrate", name,
+                            ch.get("load_percent", 0), s["bus"].get("threshold_percent", 80))
     else:
         print(f"ecu-sim up: run failed: {reason}", file=sys.stderr)
     return status
@@ -131,6 +134,7 @@ TOOLS = (
     ("busload", "bus.busload", "per-ID frame rates and bus load, like can-utils' canbusload"),
     ("record", "bus.recorder", "record every frame of a bus to a candump -L log"),
     ("node", "ecusim.nodes", "run one node (plant, channel or an ECU) against a running bus"),
+    ("compare", "ecusim.compare", "run scenarios (and seeds) and write a report comparing them"),
 )
 
 

@@ -224,3 +224,29 @@ def test_ctrl_c_stops_every_process_and_keeps_what_ran(tmp_path, no_orphans):
     assert 0 < summary["steps"] < 2400  # the steps that ran are written
     rows = (out / "trajectory.csv").read_text().splitlines()
     assert len(rows) == 1 + summary["steps"] * 10
+
+
+def test_nodes_started_one_by_one_against_a_running_hub_equal_the_twin(tmp_path, hub):
+    # `ecu-sim node ...` runs each node alone (e.g. on another machine, or replaced by your own):
+    # here every node is its own `ecu-sim node` command against one hub started apart.
+    sc = _scenario(tmp_path, duration=5.0, **{"platoon.followers": 3})
+    base = [sys.executable, "-m", "ecusim.cli", "node"]
+    port = ["--port", str(hub.port)]
+    procs = [subprocess.Popen(base + ["channel", str(sc)] + port, cwd=ROOT, stdout=subprocess.PIPE, text=True)]
+    procs += [subprocess.Popen(base + ["ecu", str(sc), "--vehicle", str(i)] + port, cwd=ROOT,
+                               stdout=subprocess.PIPE, text=True) for i in (1, 2, 3)]
+    try:
+        for p in procs:  # each prints JSON reports; the first is "ready" once its bus is open
+            assert json.loads(p.stdout.readline())["event"] == "ready"
+        plant = subprocess.run(base + ["plant", str(sc), "--out", str(tmp_path / "nodes")] + port, cwd=ROOT,
+                               capture_output=True, text=True, timeout=60)
+        assert plant.returncode == 0, plant.stderr
+        for p in procs:  # the plant's end-of-run SIM_Sync ends every node
+            assert p.wait(timeout=10) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            p.stdout.close()
+    assert (tmp_path / "nodes" / "trajectory.csv").read_bytes() == _twin(sc, tmp_path / "twin")
