@@ -99,11 +99,15 @@ def run_hub(host: str, port: int, report: Report = print_report) -> int:
     import asyncio
     import signal
 
-    from bus.hub import Hub
+    from bus.hub import Hub, HubError
 
     async def serve() -> None:
         hub = Hub(host, port)
-        await hub.start()
+        try:
+            await hub.start()
+        except HubError as exc:
+            hint = " (another run or `ecu-sim bus` on that port? --port 0 picks a free one)" if port else ""
+            raise HubError(f"{exc}{hint}") from None
         stop = asyncio.Event()
         asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
         report("ready", node="hub", port=hub.port)

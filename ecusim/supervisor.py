@@ -51,8 +51,14 @@ def _child(name: str, target, conn: Connection) -> None:
     except Stop:
         status = 128 + signal.SIGTERM
     except Exception as exc:  # a node that crashes reports one line, then exits non-zero
-        log.exception("node crashed")
-        report("crash", error=f"{type(exc).__name__}: {exc}")
+        from bus.factory import BusLost, BusUnavailable
+        from bus.hub import HubError
+
+        if isinstance(exc, (HubError, BusUnavailable, BusLost)):  # the environment, not a bug
+            report("crash", error=str(exc))
+        else:
+            log.exception("node %s crashed", name)
+            report("crash", error=f"{type(exc).__name__}: {exc}")
     finally:
         cpu = os.times()
         report("cpu", user_s=cpu.user, system_s=cpu.system)
@@ -196,7 +202,7 @@ class Supervisor:
         while not all(self.nodes[n].ready for n in names):
             dead = [self.nodes[n] for n in names if self.nodes[n].exitcode is not None]
             if dead:
-                raise RunFailed(self._exit_text(dead[0]) + " while starting")
+                raise RunFailed("while starting, " + self._exit_text(dead[0]))
             if time.monotonic() > deadline:
                 slow = [n for n in names if not self.nodes[n].ready]
                 raise RunFailed(f"not ready within {self.start_timeout_s:g} s: {', '.join(slow)}")
