@@ -67,7 +67,7 @@ class Start:
 def start(sc: Scenario) -> Start:
     """Leader profile, number of steps and the initial platoon state.
 
-    Every vehicle starts at v0 (default: the leader's first speed), spaced
+    Every vehicle starts at v0 (default: the leader's first speed, the lead-in's if there is one), spaced
     x_{i-1} - x_i = h_d v0 + L (zero spacing error, eq. 5) unless the scenario
     sets initial_spacing.
     """
@@ -75,6 +75,9 @@ def start(sc: Scenario) -> Start:
         profile = LeaderProfile.load(sc.leader.profile)
     except ProfileError as exc:
         raise ScenarioError(f"leader.profile: {exc}") from None
+    lead = sc.leader.lead_in
+    if lead is not None:  # a synthetic lead-in before the recorded data (scenario key leader.lead_in)
+        profile = profile.with_lead_in(lead.from_speed, lead.duration)
     if abs(profile.dt - sc.dt) > 1e-9:
         raise ScenarioError(f"dt: {sc.dt} s differs from the leader profile's step {profile.dt} s")
     steps = sc.steps(profile.duration)

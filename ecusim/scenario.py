@@ -40,8 +40,19 @@ class PlatoonConfig(_Strict):
     initial_spacing: PosFloat | None = None
 
 
+class LeadInConfig(_Strict):
+    """A synthetic lead-in before the recorded profile (not NGSIM data): the leader's speed blends
+    from ``from_speed`` to the profile's first speed over ``duration`` s (raised cosine), so the
+    platoon can start at the paper's 25 m/s (section V.A) while the recorded data stay unchanged."""
+
+    from_speed: Annotated[float, Field(ge=0)]
+    duration: PosFloat
+
+
 class LeaderConfig(_Strict):
     profile: Path = Path("data/ngsim_i80_leader.csv")
+    #: null = none: the run starts with the profile's first sample
+    lead_in: LeadInConfig | None = None
 
 
 class WConfig(_Strict):
@@ -151,6 +162,10 @@ class Scenario(_Strict):
                 raise ValueError(f"{where}.dst: vehicle {o.dst} does not exist (followers: {n})")
             if o.src is not None and o.dst is not None and o.dst - o.src not in (1, 2):
                 raise ValueError(f"{where}: no V2V link {o.src} -> {o.dst} (links go to the next two followers)")
+        lead = self.leader.lead_in
+        if lead is not None and abs(round(lead.duration / self.dt) * self.dt - lead.duration) > 1e-9:
+            raise ValueError(f"leader.lead_in.duration: {lead.duration} s is not a whole number of steps "
+                             f"(dt = {self.dt} s)")
         return self
 
     def controller_params(self) -> ControllerParams:

@@ -28,6 +28,8 @@ class LeaderProfile:
     x: np.ndarray
     v: np.ndarray
     dt: float
+    #: leading samples that are a synthetic lead-in, not recorded data (see with_lead_in)
+    lead_in_steps: int = 0
 
     @classmethod
     def load(cls, path: str | Path) -> "LeaderProfile":
@@ -62,3 +64,22 @@ class LeaderProfile:
     def commands(self) -> np.ndarray:
         """u0(k) for k = 0 .. len-2 (see the class docstring)."""
         return np.diff(self.v) / self.dt
+
+    def with_lead_in(self, from_speed: float, duration: float) -> "LeaderProfile":
+        """This profile behind a synthetic lead-in of ``duration`` s (a whole number of steps).
+
+        The lead-in speed is a raised-cosine blend v(t) = v_r + (from_speed - v_r)(1 + cos(pi t/D))/2,
+        t = 0 .. D, from ``from_speed`` to the recorded first speed v_r, with zero acceleration at
+        both ends; its last sample is the recorded first sample, which follows with every recorded
+        speed unchanged.  Positions: the trapezoid rule over the lead-in, the recorded x after it.
+        """
+        n = int(round(duration / self.dt))
+        if n < 1 or abs(n * self.dt - duration) > 1e-9:
+            raise ProfileError(f"lead-in duration {duration} s is not a positive whole number of steps of {self.dt} s")
+        v_r = float(self.v[0])
+        lead = v_r + (from_speed - v_r) * 0.5 * (1.0 + np.cos(np.pi * np.arange(n) / n))
+        x_lead = np.concatenate(([0.0], np.cumsum(self.dt * (lead[:-1] + lead[1:]) / 2)))
+        x_join = x_lead[-1] + self.dt * (lead[-1] + v_r) / 2
+        v = np.concatenate((lead, self.v))
+        x = np.concatenate((x_lead, x_join + self.x))
+        return LeaderProfile(t=np.arange(len(v)) * self.dt, x=x, v=v, dt=self.dt, lead_in_steps=n)
