@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -97,7 +98,6 @@ def run_hub(host: str, port: int, report: Report = print_report) -> int:
     """The hub (bus.hub.Hub) as a supervised node: reports ``ready`` with its port, serves until
     SIGTERM, then reports its statistics."""
     import asyncio
-    import signal
 
     from bus.hub import Hub, HubError
 
@@ -161,6 +161,13 @@ def run_recorder(sc: Scenario, bus_cfg: BusConfig, codec: Codec, path: Path, rep
         bus.shutdown()
 
 
+def bitrate(codec: Codec) -> int:
+    """The nominal bitrate of the DBC's bus (bus load is a share of it), else 500 kbit/s."""
+    from bus.stats import DEFAULT_BITRATE, dbc_bitrate
+
+    return dbc_bitrate(codec.db) or DEFAULT_BITRATE
+
+
 def bus_summary(log_path: Path, codec: Codec, sim_time_s: float | None = None) -> dict:
     """Frame counts, rates and bus load of a recorded run (bus.stats on the log).
 
@@ -168,10 +175,9 @@ def bus_summary(log_path: Path, codec: Codec, sim_time_s: float | None = None) -
     and load are taken over the simulated time: the load the same traffic puts on a real bus
     at the design cycle of 100 ms. (Wall-clock windows would only measure the emulator's speed.)
     """
-    from bus.stats import analyze_log, dbc_bitrate, message_names
+    from bus.stats import analyze_log, message_names
 
-    bitrate = dbc_bitrate(codec.db) or 500_000
-    d = analyze_log(log_path, bitrate=bitrate, names=message_names(codec.db), duration=sim_time_s).to_dict()
+    d = analyze_log(log_path, bitrate=bitrate(codec), names=message_names(codec.db), duration=sim_time_s).to_dict()
     if sim_time_s is not None:
         d["basis"] = "simulated time"
         for ch in d["channels"].values():
@@ -271,8 +277,6 @@ def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, repo
         status, error = EXIT_STOPPED, f"stopped at step {stepper.k} (SIGTERM)"
     finally:
         # what ran is written, also when the supervisor's SIGTERM arrives meanwhile
-        import signal
-
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
         wall = time.perf_counter() - t0
         bus.shutdown()

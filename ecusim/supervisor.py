@@ -89,8 +89,6 @@ class Supervisor:
         self.timeout_s, self.start_timeout_s, self.step_timeout_s = timeout_s, start_timeout_s, step_timeout_s
         self.nodes: dict[str, Node] = {}
         self.events: list[dict] = []
-        self.progress: dict = {}
-        self.plant_done: dict | None = None
         self.bus_cfg: BusConfig = sc.bus
 
     # ---- processes -----------------------------------------------------------------------
@@ -143,14 +141,11 @@ class Supervisor:
             node.ready = True
             node.last = msg
         elif ev == "progress":
-            self.progress = msg
             if self.display:
                 self.display.update(msg)
         elif ev == "bus":
             if self.display:
                 self.display.bus(msg)
-        elif ev == "done":
-            self.plant_done = msg
         elif ev == "cpu":
             node.cpu_s = msg["user_s"] + msg["system_s"]
         if ev in ("exit", "crash", "done"):
@@ -219,7 +214,7 @@ class Supervisor:
         sc = self.sc
         self._t0 = time.monotonic()
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.display = _Display(sc) if self.live else None
+        self.display = _Display(sc, nodes.bitrate(self.codec)) if self.live else None
         status, reason = 1, "unknown"
         try:
             with stop_on_signals(signal.SIGTERM):
@@ -305,14 +300,12 @@ class _Display:
 
     COLORS = {Mode.CACC1: "green", Mode.CACC2: "cyan", Mode.CACC3: "yellow", Mode.ACC: "red"}
 
-    def __init__(self, sc: Scenario) -> None:
+    def __init__(self, sc: Scenario, bitrate: int) -> None:
         from rich.console import Console
         from rich.live import Live
 
-        from bus.stats import DEFAULT_BITRATE
-
         self.sc = sc
-        self.bitrate = DEFAULT_BITRATE
+        self.bitrate = bitrate
         self.load: float | None = None
         self.frames = 0
         self._last: dict = {}
