@@ -5,6 +5,13 @@ followers' from their ECUs), asks the seeded :class:`bus.loss.Channel` which
 links j -> j+1, j -> j+2 deliver, forwards each delivered BSM's payload bytes
 unchanged as ``V2V_Rx_j_d`` (so the E2E CRC is checked end to end by the
 receiving ECU), then sends ``CHAN_Done(k)``.
+
+With faults (the run's :class:`ecusim.faults.FaultPlan`) it waits only for the
+BSMs that can come (not those of a silent ECU or a dropped frame), takes links
+down on top of the loss model (link_down, v2v_blackout, burst_loss), and tells
+its process shell how long to hold the forwards back (``v2v_delay``).  A valid
+BSM with the counter of an earlier step is late and dropped; a BSM that fails
+its E2E check is forwarded as it is, for the receiver to reject.
 """
 
 from __future__ import annotations
@@ -17,9 +24,12 @@ from ecu.node import END_OF_RUN
 
 
 class ChannelCore:
-    def __init__(self, codec: Codec, channel: loss.Channel, followers: int) -> None:
+    def __init__(self, codec: Codec, channel: loss.Channel, followers: int, plan=None) -> None:
         self.codec = codec
         self.channel = channel
+        self.plan = plan
+        self.delay_s = 0.0  # how long the shell holds back the forwards of the last decided step
+        self.expected = followers + 1  # BSMs the open step waits for
         self.n = followers
         msg = codec.message
         self.id_sync = msg("SIM_Sync").frame_id
@@ -38,14 +48,17 @@ class ChannelCore:
             return []
         j = self.id_bsm.get(fid)
         if j is not None:
-            # Position feeds the distance-dependent loss model. A corrupted BSM still
-            # occupies the medium; its position is whatever the bytes decode to.
-            entry = (bytes(frame.data), self.codec.decode(frame).signals["Position"])
+            # Position feeds the distance-dependent loss model, from valid BSMs only
+            # (a corrupted one still occupies the medium and is forwarded).
+            d = self.codec.decode(frame)
+            entry = (bytes(frame.data), d.signals["Position"] if d.e2e_ok else None)
             if j == 0:
                 self.leader_next = entry  # the plant sends it just before SIM_Sync(k)
             elif self.k is not None:
+                if d.e2e_ok and d.counter != self.k % 16:
+                    return []  # a valid BSM of an earlier step: late
                 self.bsm[j] = entry
-                if len(self.bsm) == self.n + 1:
+                if len(self.bsm) == self.expected:
                     return self._decide()
             return []  # (an ECU's BSM after its step was decided is late: dropped)
         if fid != self.id_sync:
@@ -60,13 +73,20 @@ class ChannelCore:
         self.k = k
         self.bsm = {0: self.leader_next} if self.leader_next is not None else {}
         self.leader_next = None
+        plan = self.plan
+        self.expected = self.n + 1 if not plan else sum(plan.bsm_expected(j, k) for j in range(self.n + 1))
+        if len(self.bsm) >= self.expected:  # nothing more can come (e.g. every ECU silent)
+            out += self._decide()
         return out
 
     def _decide(self) -> list[can.Message]:
         k, bsm, pos = self.k, self.bsm, self.pos
         for j, (_, p) in bsm.items():
-            pos[j] = p  # a silent sender keeps its last known position
-        delivered = self.channel.step(k, pos)
+            if p is not None:
+                pos[j] = p  # a silent sender keeps its last known position
+        plan = self.plan
+        delivered = self.channel.step(k, pos, plan.link_mask(k) if plan else None)
+        self.delay_s = plan.v2v_delay(k) if plan else 0.0
         out = [
             can.Message(arbitration_id=rx_id, data=bsm[src][0], is_extended_id=False)
             for rx_id, (src, _), ok in zip(self.rx_ids, self.channel.links, delivered) if ok and src in bsm

@@ -7,11 +7,11 @@ are 1..N.  All frames are standard 11-bit, little-endian (Intel), cycle 100 ms.
 
 ID plan (lower ID = higher priority on CAN arbitration)::
 
-    0x010 SIM_Sync, 0x011 CHAN_Done          sync
+    0x010 SIM_Sync, 0x011 CHAN_Done, 0x012 SIM_Fault   sync, fault announcements
     0x100+i ECU_AccelCmd_i                   commands
     0x200+i PLANT_Radar_i, 0x280+i PLANT_Ego_i   sensors
     0x400+j V2V_BSM_j, 0x480+2*dst+(dst-src-1) V2V_Rx_src_dst   V2V
-    0x600+i ECU_Status_i                     status
+    0x600+i ECU_Status_i, 0x640 PLANT_CmdMonitor   status
 
 End-to-end protection (AUTOSAR E2E profile 2 as ``cantools.autosar`` computes
 it): CRC in byte 0, 4-bit alive counter in the low nibble of byte 1.  Each
@@ -51,11 +51,17 @@ ID_EGO = 0x280
 ID_V2V_BSM = 0x400
 ID_V2V_RX = 0x480
 ID_STATUS = 0x600
+ID_SIM_FAULT = 0x012
+ID_CMD_MONITOR = 0x640
 
 E2E_PROFILE = "P02"
 E2E_ID_V2V_BASE = 0x80
 
 MODE_CHOICES = {0: "CACC1", 1: "CACC2", 2: "CACC3", 3: "ACC", 7: "FAULT"}
+FAULT_KIND_CHOICES = {1: "LINK_DOWN", 2: "V2V_BLACKOUT", 3: "BURST_LOSS", 4: "V2V_DELAY", 5: "ECU_CRASH",
+                      6: "ECU_HANG", 7: "ECU_RESTART", 8: "FRAME_CORRUPT", 9: "FRAME_DROP", 10: "BABBLING_NODE",
+                      11: "NODE_BUS_OFF", 12: "RADAR_DROPOUT", 13: "RADAR_NOISE"}
+FALLBACK_CHOICES = {0: "OK", 1: "HOLD", 2: "DECEL"}
 
 # Vector's standard GenMsgSendType enumeration.
 SEND_TYPES = [
@@ -152,6 +158,15 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
             _sig("Delivered", 32, 8, receivers=["PLANT"], comment="V2V_Rx frames sent in step k"),
             _sig("Dropped", 40, 8, receivers=["PLANT"], comment="V2V links dropped in step k"),
         ], "Channel emulator finished step k"),
+        _message(ID_SIM_FAULT, "SIM_Fault", 7, "PLANT", [
+            _sig("Index", 0, 8, receivers=["CHANNEL", *ecus], comment="Fault number in the run's fault list"),
+            _sig("Kind", 8, 8, receivers=["CHANNEL", *ecus], choices=FAULT_KIND_CHOICES),
+            _sig("Phase", 16, 8, receivers=["CHANNEL", *ecus], choices={1: "START", 2: "END"}),
+            _sig("Target", 24, 16, receivers=["CHANNEL", *ecus],
+                 comment="Vehicle (0 = channel node), 0xF000 + i = a message of vehicle i, 0xFFFF = all"),
+            _sig("Step", 40, 16, receivers=["CHANNEL", *ecus], comment="Low 16 bits of the step index"),
+        ], "Test bench: a scripted fault starts or ends with step k (sent before SIM_Sync(k))",
+            send_type="Spontaneous"),
     ]
     for i in range(1, n + 1):
         messages.append(_message(
@@ -188,7 +203,7 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
                 f"V2V_BSM_{src} delivered to vehicle {dst}; payload forwarded unchanged",
                 send_type="CyclicIfActive", e2e_data_id=E2E_ID_V2V_BASE + src))
     for i in range(1, n + 1):
-        messages.append(_message(ID_STATUS + i, f"ECU_Status_{i}", 7, ecu(i), [
+        messages.append(_message(ID_STATUS + i, f"ECU_Status_{i}", 8, ecu(i), [
             _sig("Mode", 0, 3, receivers=["PLANT"], choices=MODE_CHOICES, comment="Active controller"),
             _sig("Alpha", 3, 1, receivers=["PLANT"], comment="Fresh valid V2V frame from i-1"),
             _sig("Beta", 4, 1, receivers=["PLANT"], comment="Fresh valid V2V frame from i-2"),
@@ -197,7 +212,22 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
             _sig("RejectedFrames", 32, 8, receivers=["PLANT"],
                  comment="Frames rejected by counter/CRC/freshness in this step (saturating)"),
             _sig("Step", 40, 16, receivers=["PLANT"], comment="Low 16 bits of the step index"),
+            _sig("RadarHold", 56, 1, receivers=["PLANT"], comment="No fresh valid radar: range dead-reckoned"),
+            _sig("EgoHold", 57, 1, receivers=["PLANT"], comment="No fresh ego frame: speed dead-reckoned"),
+            _sig("Transfer", 58, 1, receivers=["PLANT"],
+                 comment="Bumpless transfer: command ramps from the applied acceleration"),
         ], f"Status of follower {i}"))
+    messages.append(_message(ID_CMD_MONITOR, "PLANT_CmdMonitor", 8, "PLANT", [
+        _sig("Vehicle", 0, 8, receivers=[]),
+        _sig("State", 8, 8, receivers=[], choices=FALLBACK_CHOICES,
+             comment="Command fallback: OK, HOLD (last command held), DECEL (comfortable braking)"),
+        _sig("MissingSteps", 16, 8, receivers=[], comment="Steps without a valid command (saturating)"),
+        _sig("RejectedCmds", 24, 8, receivers=[], comment="Commands rejected by the E2E check in this step"),
+        _sig("Applied", 32, 16, signed=True, scale=0.001, unit="m/s^2", receivers=[],
+             comment="Acceleration applied over the step"),
+        _sig("Step", 48, 16, receivers=[], comment="Low 16 bits of the step index"),
+    ], "Plant's command monitor: sent for a vehicle whose command is missing, rejected or just restored",
+        send_type="Spontaneous"))
 
     nodes = [
         Node("PLANT", comment="Vehicle dynamics, NGSIM leader replay, sensors, step clock"),

@@ -450,8 +450,9 @@ class Channel:
         """BSMs offered per link (every link carries one per step)."""
         return np.full(len(self.links), self._steps, dtype=np.int64)
 
-    def step(self, step: int, positions: Sequence[float]) -> np.ndarray:
-        """Delivery decision for every link at ``step`` (bool array aligned with ``links``)."""
+    def step(self, step: int, positions: Sequence[float], down: np.ndarray | None = None) -> np.ndarray:
+        """Delivery decision for every link at ``step`` (bool array aligned with ``links``);
+        ``down``: links a fault takes down this step (True = lost), applied like an outage."""
         if self._last_step is not None and step <= self._last_step:
             raise ValueError(f"step must increase: got {step} after {self._last_step}")
         self._last_step = step
@@ -459,6 +460,8 @@ class Channel:
         for start, end, mask in self._outage_masks:
             if start <= step < end:
                 out = out & ~mask
+        if down is not None:
+            out = out & ~down
         self._steps += 1
         self.delivered += out
         return out

@@ -1,11 +1,13 @@
 """The ECU of follower i as a frame-in/frames-out object (the ECU process only moves frames).
 
-On ``SIM_Sync(k)`` the ECU takes the newest radar and ego frames and the V2V
+On ``SIM_Sync(k)`` the ECU takes the radar and ego frames of step k and the V2V
 frames the channel delivered for step k-1 (DESIGN section 3): a V2V frame
 counts (alpha or beta = 1) only if its E2E CRC is valid and its alive counter
-is (k-1) mod 16.  It runs the pure controller and answers with its BSM, its
+is (k-1) mod 16.  It runs the ECU application (:class:`ecu.logic.EcuLogic`:
+the controller and its fail-safe rules) and answers with its BSM, its
 acceleration command and its status, in that order (the BSMs are on the
-critical path through the channel emulator).
+critical path through the channel emulator).  Frame faults of the run's fault
+plan act on what it sends.
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from dataclasses import dataclass
 import can
 
 from bus.codec import Codec
-from ecu.controller import Controller, ControllerParams
+from ecu.controller import ControllerParams
+from ecu.logic import EGO_HOLD, RADAR_HOLD, TRANSFER, EcuLogic, FailSafeParams
 
 log = logging.getLogger(__name__)
 
@@ -34,13 +37,17 @@ class _Rx:
 class EcuCore:
     """Follower ``vehicle``'s ECU: decodes its frames by DBC name, runs the controller."""
 
-    def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, max_age_s: float | None = None) -> None:
+    def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, max_age_s: float | None = None,
+                 failsafe: FailSafeParams = FailSafeParams(), plan=None) -> None:
         """``max_age_s`` None: lockstep freshness (the frame's counter is that of step k-1);
-        a number: real-time freshness by age (received at most that long before SIM_Sync, and
-        not a repeat of the counter already used)."""
+        a number: real-time freshness by age (received at most that long before SIM_Sync, from
+        step k-1 or k-2, and not a repeat of the counter already used).  ``plan``: the run's
+        :class:`ecusim.faults.FaultPlan` (frame faults on this ECU's frames)."""
         self.codec = codec
         self.vehicle = i = vehicle
-        self.ctrl = Controller(params, vehicle)
+        self.logic = EcuLogic(params, failsafe, vehicle, codec.quantizer(f"ECU_AccelCmd_{i}", "AccelCmd"))
+        self.ctrl = self.logic.ctrl
+        self.plan = plan
         msg = codec.message
         self.id_sync = msg("SIM_Sync").frame_id
         self.id_radar = msg(f"PLANT_Radar_{i}").frame_id
@@ -49,7 +56,6 @@ class EcuCore:
         self.id_rx = {msg(f"V2V_Rx_{i - h}_{i}").frame_id: h for h in (1, 2) if i - h >= 0}
         #: the frames this node reads (bus filters)
         self.listen = [self.id_sync, self.id_radar, self.id_ego, *self.id_rx]
-        self.q_cmd = codec.quantizer(f"ECU_AccelCmd_{i}", "AccelCmd")
         self.names = (f"V2V_BSM_{i}", f"ECU_AccelCmd_{i}", f"ECU_Status_{i}")
         self.radar: dict | None = None
         self.ego: dict | None = None
@@ -89,7 +95,8 @@ class EcuCore:
         if self.max_age_s is None:
             fresh = rx.counter == (k - 1) % 16
         else:
-            fresh = self.sync_stamp - rx.stamp <= self.max_age_s and rx.counter != self.used_counter.get(hop)
+            fresh = (self.sync_stamp - rx.stamp <= self.max_age_s and rx.counter != self.used_counter.get(hop)
+                     and rx.counter is not None and (k - 1 - rx.counter) % 16 <= 1)
         if rx.ok and fresh:
             self.used_counter[hop] = rx.counter
             return rx.accel
@@ -100,21 +107,26 @@ class EcuCore:
     def step(self, k: int) -> list[can.Message]:
         if k == self.last_step:
             return []  # a repeated SIM_Sync: already answered
-        if self.radar is None or self.ego is None:
-            raise RuntimeError(f"ECU {self.vehicle}: SIM_Sync({k}) before its radar and ego frames")
         a1, a2 = self._v2v(1, k), self._v2v(2, k)
         r, ego = self.radar, self.ego
-        out = self.ctrl.step(r["Range"], r["RangeRate"], ego["Speed"], a1, a2)
-        u = self.q_cmd(out.u)
-        self.ctrl.applied(u)
+        self.radar = self.ego = None  # each step needs its own sensor frames
+        out = self.logic.step(k, None if r is None else (r["Range"], r["RangeRate"], r["Valid"]),
+                              None if ego is None else (ego["Position"], ego["Speed"], ego["Accel"]), a1, a2)
+        u = out.u
         bsm, cmd, status = self.names
         enc = self.codec.encode
+        f = out.flags
         frames = [
-            enc(bsm, {"Position": ego["Position"], "Accel": u}, counter=k),
+            enc(bsm, {"Position": out.position, "Accel": u}, counter=k),
             enc(cmd, {"AccelCmd": u}, counter=k),
-            enc(status, {"Mode": int(out.mode), "Alpha": out.alpha, "Beta": out.beta, "SpacingError": out.e,
-                         "RejectedFrames": min(self.rejected, 255), "Step": k & 0xFFFF}, counter=k),
+            enc(status, {"Mode": out.mode, "Alpha": out.alpha, "Beta": out.beta, "SpacingError": out.e,
+                         "RejectedFrames": min(self.rejected, 255), "Step": k & 0xFFFF,
+                         "RadarHold": int(bool(f & RADAR_HOLD)), "EgoHold": int(bool(f & EGO_HOLD)),
+                         "Transfer": int(bool(f & TRANSFER))}, counter=k),
         ]
         self.rejected = 0
         self.last_step = k
+        plan = self.plan
+        if plan:
+            frames = [x for x in (plan.tx(bsm, k, frames[0]), plan.tx(cmd, k, frames[1])) if x is not None] + [frames[2]]
         return frames

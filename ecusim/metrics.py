@@ -9,7 +9,8 @@ import numpy as np
 
 from ecu.controller import Mode
 from ecusim.scenario import dump_scenario
-from ecusim.twin import LEADER_MODE, RunResult
+from ecu.logic import FAULT
+from ecusim.twin import MODE_NAMES, NO_STATUS, RunResult
 
 TRAJECTORY_COLUMNS = ("t", "vehicle", "x", "v", "a", "u", "mode", "alpha", "beta", "spacing_error", "speed_error")
 
@@ -22,6 +23,9 @@ def summary(r: RunResult) -> dict:
     for i in range(1, r.followers + 1):
         modes = r.mode[:, i]
         occupancy = {m.name: float(np.mean(modes == m)) for m in Mode}
+        for value in (FAULT, NO_STATUS):  # fail-safe, or no status at all (crashed, hung, off)
+            if np.any(modes == value):
+                occupancy[MODE_NAMES[value]] = float(np.mean(modes == value))
         hit = np.nonzero(gap[:, i] <= 0.0)[0]
         vehicles.append({
             "vehicle": i,
@@ -42,7 +46,7 @@ def summary(r: RunResult) -> dict:
         for j, (s, d) in enumerate(r.links)
     ]
     sim_time = len(r.t) * T
-    return {
+    out = {
         "scenario": r.scenario.name,
         "seed": r.scenario.seed,
         "policy": r.scenario.controller.policy,
@@ -56,6 +60,28 @@ def summary(r: RunResult) -> dict:
         "vehicles": vehicles,
         "links": links,
     }
+    if r.scenario.faults or any(e["event"].startswith(("fault_", "command_", "fallback_")) for e in r.events):
+        out["failsafe"] = failsafe_summary(r)
+    return out
+
+
+def failsafe_summary(r: RunResult) -> dict:
+    """Per follower: steps on the plant's command fallback and in the ECU's FAULT state, and the
+    largest change of applied acceleration between steps (the jump a restart must not make)."""
+    from collections import Counter
+
+    count = Counter((e["event"], e.get("vehicle")) for e in r.events)
+    jerk = np.abs(np.diff(r.a[:, 1:], axis=0)) / r.scenario.dt if len(r.t) > 1 else np.zeros((0, r.followers))
+    return {
+        "crc_rejected_commands": r.counters.get("crc_rejected_commands", 0),
+        "vehicles": [{"vehicle": i,
+                      "command_missing": count[("command_missing", i)],
+                      "fallback_decel": count[("fallback_decel", i)],
+                      "fault_steps": int(np.sum(r.mode[:, i] == FAULT)),
+                      "no_status_steps": int(np.sum(r.mode[:, i] == NO_STATUS)),
+                      "max_jerk_mps3": float(jerk[:, i - 1].max()) if len(jerk) else 0.0}
+                     for i in range(1, r.followers + 1)],
+    }
 
 
 def trajectory_csv(r: RunResult) -> str:
@@ -65,8 +91,7 @@ def trajectory_csv(r: RunResult) -> str:
     when their values are bit-identical (the lockstep-equals-twin check).
     """
     e, dv = r.spacing_error(), r.speed_error()
-    names = {m.value: m.name for m in Mode}
-    names[LEADER_MODE] = "LEADER"
+    names = MODE_NAMES
     n1 = r.followers + 1
 
     def col(a: np.ndarray) -> list[str]:  # row-major: step by step, vehicle by vehicle

@@ -5,10 +5,17 @@ reports ``ready``, then loops ``recv -> core.handle -> send`` until the plant's
 end-of-run ``SIM_Sync``, a signal, or the loss of the bus.  The supervisor runs
 them as forked processes; ``ecu-sim node ecu --vehicle 3 ...`` runs one alone
 (e.g. against a bus started elsewhere), printing its reports as JSON lines.
+
+Under the supervisor each node also has a control pipe (:class:`Control`):
+faults injected while a lockstep run is paused arrive there and are added to the
+node's fault plan before it handles the next ``SIM_Sync``; ``bus_off`` /
+``bus_on`` cut and restore its bus connection; the plant pauses before the steps
+where the supervisor acts on a process (kill, stop, restart) and waits for ``go``.
 """
 
 from __future__ import annotations
 
+import heapq
 import json
 import logging
 import signal
@@ -52,26 +59,106 @@ def sender(bus):
     return send_each
 
 
-def _serve(bus, core, report: Report, name: str) -> int:
-    """recv -> handle -> send until the end of the run."""
-    listen(bus, core.listen)
-    recv, send, handle = bus.recv, sender(bus), core.handle
-    report("ready", node=name)
-    while not core.ended:
-        frame = recv(1.0)
-        if frame is not None:
-            out = handle(frame)
-            if out:
-                send(out)
-    report("exit", node=name, reason="end of run")
-    return EXIT_OK
+class Control:
+    """The supervisor's end of a node's pipe, seen from the node: messages are dicts with an ``op``."""
+
+    def __init__(self, conn) -> None:
+        self.conn = conn
+
+    def poll(self) -> list[dict]:
+        out = []
+        try:
+            while self.conn.poll():
+                out.append(self.conn.recv())
+        except (EOFError, OSError):
+            pass
+        return out
+
+    def wait(self) -> dict:
+        """Block for the next message; an ``end`` if the supervisor is gone."""
+        try:
+            return self.conn.recv()
+        except (EOFError, OSError):
+            return {"op": "end"}
 
 
-def _run(name: str, bus_cfg: BusConfig, make_core, report: Report) -> int:
-    core = make_core()
+def plan_for(sc: Scenario, injected=()):
+    """The run's fault plan: the scenario's faults, then those injected so far ((fault, step) pairs)."""
+    from ecusim.faults import FaultPlan
+
+    plan = FaultPlan(sc)
+    for fault, now in injected:
+        plan.add(fault, now)
+    return plan
+
+
+IDLE_S = 0.05  # how often an idle node looks at its control pipe
+
+
+def _serve(bus_cfg: BusConfig, core, report: Report, name: str, control: Control | None = None,
+           newest_only: bool = False) -> int:
+    """recv -> handle -> send until the end of the run.
+
+    ``newest_only`` (the ECU): after a step's answer, frames that are already waiting are read
+    first and only the newest step is answered (an ECU that was stopped catches up without
+    answering the steps it slept through).  Delayed forwards (the channel under v2v_delay)
+    go out when due.
+    """
     bus = open_bus(bus_cfg)
     try:
-        return _serve(bus, core, report, name)
+        listen(bus, core.listen)
+        recv, send, handle = bus.recv, sender(bus), core.handle
+        sync_id = getattr(core, "id_sync", None)
+        plan = getattr(core, "plan", None)
+        delayed: list = []  # (due, seq, frames) of the channel under v2v_delay
+        seq = 0
+        report("ready", node=name)
+        while not core.ended:
+            timeout = 1.0
+            if control is not None:
+                timeout = IDLE_S
+            if delayed:
+                timeout = max(0.0, min(timeout, delayed[0][0] - time.monotonic()))
+            frame = recv(timeout)
+            while delayed and delayed[0][0] <= time.monotonic():
+                send(heapq.heappop(delayed)[2])
+            if control is not None and (frame is None or frame.arbitration_id == sync_id):
+                for msg in control.poll():
+                    op = msg.get("op")
+                    if op == "fault" and plan is not None:
+                        plan.add(msg["fault"], msg["now"])
+                    elif op == "bus_off":
+                        bus.shutdown()
+                        report("bus_off", node=name)
+                        while (m := control.wait()).get("op") != "bus_on":
+                            if m.get("op") == "fault" and plan is not None:
+                                plan.add(m["fault"], m["now"])
+                            elif m.get("op") == "end":
+                                report("exit", node=name, reason="supervisor gone")
+                                return EXIT_OK
+                        bus = open_bus(bus_cfg)
+                        listen(bus, core.listen)
+                        recv, send = bus.recv, sender(bus)
+                        frame = None
+                        report("ready", node=name)
+            if frame is None:
+                continue
+            out = handle(frame)
+            if not out:
+                continue
+            if newest_only:
+                while (nxt := recv(0)) is not None:
+                    more = handle(nxt)
+                    if more:
+                        out = more
+            delay = getattr(core, "delay_s", 0.0)
+            if delay > 0 and len(out) > 1:  # hold the forwards back, report CHAN_Done now
+                seq += 1
+                heapq.heappush(delayed, (time.monotonic() + delay, seq, out[:-1]))
+                out = out[-1:]
+            send(out)
+        report("exit", node=name, reason="end of run")
+        return EXIT_OK
     except BusLost as exc:
         log.error("%s: bus lost: %s", name, exc)
         report("exit", node=name, reason=f"bus lost: {exc}")
@@ -80,18 +167,52 @@ def _run(name: str, bus_cfg: BusConfig, make_core, report: Report) -> int:
         bus.shutdown()
 
 
-def run_ecu(sc: Scenario, vehicle: int, bus_cfg: BusConfig, codec: Codec, report: Report = print_report) -> int:
+def run_ecu(sc: Scenario, vehicle: int, bus_cfg: BusConfig, codec: Codec, report: Report = print_report,
+            control: Control | None = None, injected=()) -> int:
     from ecu.node import EcuCore
+    from ecusim.twin import ecu_failsafe
 
     max_age = 1.5 * sc.dt / sc.timing.speedup if sc.timing.mode == "realtime" else None
-    return _run(f"ecu{vehicle}", bus_cfg, lambda: EcuCore(codec, sc.controller_params(), vehicle, max_age), report)
+    core = EcuCore(codec, sc.controller_params(), vehicle, max_age, ecu_failsafe(sc), plan_for(sc, injected))
+    return _serve(bus_cfg, core, report, f"ecu{vehicle}", control, newest_only=True)
 
 
-def run_channel(sc: Scenario, bus_cfg: BusConfig, codec: Codec, report: Report = print_report) -> int:
+def run_channel(sc: Scenario, bus_cfg: BusConfig, codec: Codec, report: Report = print_report,
+                control: Control | None = None, injected=()) -> int:
     from bus.channel import ChannelCore
     from ecusim import build
 
-    return _run("channel", bus_cfg, lambda: ChannelCore(codec, build.channel(sc), sc.platoon.followers), report)
+    core = ChannelCore(codec, build.channel(sc), sc.platoon.followers, plan_for(sc, injected))
+    return _serve(bus_cfg, core, report, "channel", control)
+
+
+def run_babbler(bus_cfg: BusConfig, frame_id: int, rate_hz: float, report: Report = print_report) -> int:
+    """A babbling node: ``frame_id`` frames with 8 data bytes at ``rate_hz`` until SIGTERM."""
+    import can
+
+    bus = open_bus(bus_cfg)
+    send = sender(bus)
+    batch = max(1, int(rate_hz / 200))  # frames per write, about 200 writes a second
+    period = batch / rate_hz
+    sent = 0
+    try:
+        report("ready", node="babbler")
+        t_next = time.monotonic()
+        while True:
+            frames = [can.Message(arbitration_id=frame_id, is_extended_id=False,
+                                  data=(sent + j).to_bytes(8, "little")) for j in range(batch)]
+            send(frames)
+            sent += batch
+            t_next += period
+            pause = t_next - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+    except BusLost as exc:
+        report("exit", node="babbler", reason=f"bus lost: {exc}", frames=sent)
+        return EXIT_BUS_LOST
+    finally:
+        report("babbled", frames=sent)
+        bus.shutdown()
 
 
 def run_hub(host: str, port: int, report: Report = print_report) -> int:
@@ -192,10 +313,34 @@ class StepTimeout(Exception):
     pass
 
 
-def _lockstep(stepper, bus, step_timeout: float, on_step) -> None:
+class EndRequested(Exception):
+    """The supervisor (a test) ended the run at a pause."""
+
+
+def _pause(stepper, control: Control, report: Report) -> None:
+    """Wait at step k for the supervisor: faults to add, more pauses, then ``go`` (or ``end``)."""
+    k = stepper.k
+    report("pause", step=k)
+    while True:
+        msg = control.wait()
+        op = msg.get("op")
+        if op == "fault":
+            stepper.add_fault(msg["fault"], msg["now"])
+        elif op == "pause_at":
+            stepper.pauses.add(int(msg["step"]))
+        elif op == "go":
+            return
+        elif op == "end":
+            raise EndRequested(f"ended by the supervisor at step {k}")
+
+
+def _lockstep(stepper, bus, step_timeout: float, on_step, control: Control | None = None,
+              report: Report = print_report) -> None:
     """Each step: send the step's frames, wait for every command and CHAN_Done, integrate."""
     recv, send, handle = bus.recv, sender(bus), stepper.handle
     while not stepper.done:
+        if control is not None and stepper.k in stepper.pauses:
+            _pause(stepper, control, report)
         send(stepper.begin())
         deadline = time.monotonic() + step_timeout
         while not stepper.complete:
@@ -209,13 +354,15 @@ def _lockstep(stepper, bus, step_timeout: float, on_step) -> None:
         on_step()
 
 
-def _realtime(stepper, bus, period: float, on_step) -> list[float]:
+def _realtime(stepper, bus, period: float, on_step, report: Report = print_report) -> list[float]:
     """Send step k at t0 + k*period on the wall clock, never wait for the nodes: at each tick
     the previous step is closed with what arrived (missing commands are deadline misses).
-    Returns the jitter of every tick: how late its SIM_Sync went out, in seconds."""
+    Returns the jitter of every tick: how late its SIM_Sync went out, in seconds.
+    Reports ``clock`` (t0, period) first, so the supervisor can time process faults."""
     recv, send, handle, now = bus.recv, sender(bus), stepper.handle, time.monotonic
     jitter = []
     t0 = now() + 0.05
+    report("clock", t0=t0, period=period)
     for k in range(stepper.steps + 1):
         target = t0 + k * period
         while (left := target - now()) > 0:
@@ -241,12 +388,16 @@ def _percentiles_ms(xs: list[float]) -> dict:
 
 
 def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, report: Report = print_report,
-              step_timeout: float = 10.0, progress_every_s: float = 0.2, figures: bool = True) -> int:
-    """Step the platoon over the bus (lockstep or real time) and write the run folder, also when it fails."""
+              step_timeout: float = 10.0, progress_every_s: float = 0.2, figures: bool = True,
+              control: Control | None = None, injected=(), pauses=()) -> int:
+    """Step the platoon over the bus (lockstep or real time) and write the run folder, also when it fails.
+
+    With a control pipe (lockstep), the plant pauses before every step in ``pauses`` and every
+    process-fault edge of its plan, and waits there for the supervisor's ``go``."""
     from ecusim.metrics import write_run
     from plant.node import PlantStepper
 
-    stepper = PlantStepper(codec, sc)
+    stepper = PlantStepper(codec, sc, plan_for(sc, injected), pauses=pauses)
     bus = open_bus(bus_cfg)
     listen(bus, stepper.listen)
     status, error, jitter = EXIT_OK, None, []
@@ -265,9 +416,12 @@ def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, repo
     try:
         report("ready", node="plant")
         if realtime:
-            jitter = _realtime(stepper, bus, sc.dt / sc.timing.speedup, on_step)
+            jitter = _realtime(stepper, bus, sc.dt / sc.timing.speedup, on_step, report)
         else:
-            _lockstep(stepper, bus, step_timeout, on_step)
+            try:
+                _lockstep(stepper, bus, step_timeout, on_step, control, report)
+            except EndRequested as exc:
+                error = str(exc)  # a test ended the run early: what ran is complete
         bus.send(stepper.end_frame())
     except StepTimeout as exc:
         status, error = EXIT_STEP_TIMEOUT, str(exc)
@@ -282,7 +436,7 @@ def run_plant(sc: Scenario, bus_cfg: BusConfig, codec: Codec, folder: Path, repo
         bus.shutdown()
         result = stepper.result(wall)
         extra = {"engine": "realtime" if realtime else "lockstep", "complete": status == EXIT_OK, "error": error,
-                 "rejected_commands": stepper.rejected_cmds}
+                 "rejected_commands": stepper.rejected_cmds, "stale_commands": stepper.stale_cmds}
         if realtime:
             extra["timing"] = {"mode": "realtime", "speedup": sc.timing.speedup, "period_ms": 1000 * sc.dt / sc.timing.speedup,
                                "jitter_ms": _percentiles_ms(jitter), "deadline_misses": stepper.misses,

@@ -9,7 +9,7 @@ line that names the file and the offending key.  Relative paths in a scenario
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, ClassVar, Literal, Union
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -131,6 +131,196 @@ class BusConfig(_Strict):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
+class _Fault(_Strict):
+    """When a fault acts: ``start`` (s) or ``at_step``; ``duration`` (s) or ``steps``; no duration =
+    until the end of the run."""
+
+    start: Annotated[float, Field(ge=0)] | None = None
+    at_step: Annotated[int, Field(ge=0)] | None = None
+    duration: PosFloat | None = None
+    steps: Annotated[int, Field(ge=1)] | None = None
+
+    #: kinds whose duration is required (a window) or forbidden (permanent)
+    _needs_duration: ClassVar[bool | None] = None
+
+    @model_validator(mode="after")
+    def _when(self):
+        if (self.start is None) == (self.at_step is None):
+            raise ValueError("give exactly one of start (s) and at_step")
+        if self.duration is not None and self.steps is not None:
+            raise ValueError("give at most one of duration (s) and steps")
+        has = self.duration is not None or self.steps is not None
+        if self._needs_duration is True and not has:
+            raise ValueError(f"{self.kind} needs a duration (s) or steps")
+        if self._needs_duration is False and has:
+            raise ValueError(f"{self.kind} is permanent: no duration (ecu_restart kills and restarts)")
+        return self
+
+    def window(self, dt: float) -> tuple[int, int | None]:
+        """[first step, end step) of the fault; end None = to the end of the run."""
+        k0 = self.at_step if self.at_step is not None else int(round(self.start / dt))
+        if self.steps is not None:
+            return k0, k0 + self.steps
+        if self.duration is not None:
+            return k0, k0 + max(1, int(round(self.duration / dt)))
+        return k0, None
+
+
+Vehicle = Annotated[int, Field(ge=1)]
+
+
+class LinkDown(_Fault):
+    """One V2V link src -> dst delivers nothing."""
+
+    kind: Literal["link_down"]
+    src: Annotated[int, Field(ge=0)]
+    dst: Vehicle
+
+
+class V2VBlackout(_Fault):
+    """No V2V link delivers."""
+
+    kind: Literal["v2v_blackout"]
+
+
+class BurstLoss(_Fault):
+    """A Gilbert-Elliott loss episode on top of the channel's loss model (its own seeded stream);
+    src/dst null = every link."""
+
+    kind: Literal["burst_loss"]
+    p_good_to_bad: Prob = 0.3
+    p_bad_to_good: Prob = 0.2
+    loss_good: Prob = 0.0
+    loss_bad: Prob = 1.0
+    src: Annotated[int, Field(ge=0)] | None = None
+    dst: Vehicle | None = None
+
+
+class V2VDelay(_Fault):
+    """Real time only: the channel forwards every delivered BSM ``delay`` s late."""
+
+    kind: Literal["v2v_delay"]
+    delay: PosFloat
+
+
+class EcuCrash(_Fault):
+    """ECU process ``vehicle`` is killed (SIGKILL) and stays dead."""
+
+    kind: Literal["ecu_crash"]
+    vehicle: Vehicle
+    _needs_duration: ClassVar[bool | None] = False
+
+
+class EcuHang(_Fault):
+    """ECU process ``vehicle`` is stopped (SIGSTOP) for the duration, then continued (SIGCONT)."""
+
+    kind: Literal["ecu_hang"]
+    vehicle: Vehicle
+    _needs_duration: ClassVar[bool | None] = True
+
+
+class EcuRestart(_Fault):
+    """ECU process ``vehicle`` is killed, and a new one is started after the duration (downtime)."""
+
+    kind: Literal["ecu_restart"]
+    vehicle: Vehicle
+    _needs_duration: ClassVar[bool | None] = True
+
+
+class FrameCorrupt(_Fault):
+    """The sender flips ``bits`` bits of every frame of ``message`` (an E2E-protected one)."""
+
+    kind: Literal["frame_corrupt"]
+    message: str
+    bits: Annotated[int, Field(ge=1, le=64)] = 1
+
+
+class FrameDrop(_Fault):
+    """Frames of ``message`` never reach the bus."""
+
+    kind: Literal["frame_drop"]
+    message: str
+
+
+class BabblingNode(_Fault):
+    """A rogue node floods the bus with ``frame_id`` frames at ``rate_hz`` (null = as many
+    8-byte frames per second as the DBC's bitrate carries)."""
+
+    kind: Literal["babbling_node"]
+    frame_id: Annotated[int, Field(ge=0, le=0x7FF)] = 0x000
+    rate_hz: PosFloat | None = None
+    _needs_duration: ClassVar[bool | None] = True
+
+
+class NodeBusOff(_Fault):
+    """``node`` (ecuN or channel) loses its bus connection for the duration, then reconnects."""
+
+    kind: Literal["node_bus_off"]
+    node: str
+    _needs_duration: ClassVar[bool | None] = True
+
+
+class RadarDropout(_Fault):
+    """Follower ``vehicle``'s radar reports no target (Valid = 0)."""
+
+    kind: Literal["radar_dropout"]
+    vehicle: Vehicle
+
+
+class RadarNoise(_Fault):
+    """Gaussian noise on follower ``vehicle``'s radar (seeded per fault and step)."""
+
+    kind: Literal["radar_noise"]
+    vehicle: Vehicle
+    sigma_range: Annotated[float, Field(ge=0)] = 0.5
+    sigma_rate: Annotated[float, Field(ge=0)] = 0.1
+
+
+FaultConfig = Annotated[
+    Union[LinkDown, V2VBlackout, BurstLoss, V2VDelay, EcuCrash, EcuHang, EcuRestart, FrameCorrupt, FrameDrop,
+          BabblingNode, NodeBusOff, RadarDropout, RadarNoise],
+    Field(discriminator="kind"),
+]
+FAULT_KINDS = ("link_down", "v2v_blackout", "burst_loss", "v2v_delay", "ecu_crash", "ecu_hang", "ecu_restart",
+               "frame_corrupt", "frame_drop", "babbling_node", "node_bus_off", "radar_dropout", "radar_noise")
+#: which messages frame faults may name: (pattern, E2E-protected)
+FRAME_FAULT_MESSAGES = {"ECU_AccelCmd": True, "V2V_BSM": True, "PLANT_Radar": False, "PLANT_Ego": False}
+
+
+def parse_fault(data: Any) -> "FaultConfig":
+    """One fault from a mapping (the pytest API's faults in code); ScenarioError on bad input."""
+    from pydantic import TypeAdapter
+
+    try:
+        return TypeAdapter(FaultConfig).validate_python(data)
+    except ValidationError as exc:
+        raise ScenarioError(f"fault: {_format_error(exc)}") from None
+
+
+class PlantFailSafe(_Strict):
+    """The plant's fallback when a follower's command is missing: hold the last command for
+    ``hold_s``, then ramp (``jerk``) to ``decel`` and brake to standstill."""
+
+    hold_s: Annotated[float, Field(ge=0)] = 0.3
+    decel: PosFloat = 2.0
+    jerk: PosFloat = 2.5
+
+
+class EcuFailSafe(_Strict):
+    """An ECU without fresh radar or ego frames dead-reckons them for ``sensor_timeout_s``, then
+    goes to FAULT and ramps (``max_jerk``) to ``decel``; after a restart or whenever its
+    commands were not applied it ramps from the applied acceleration at ``max_jerk``."""
+
+    sensor_timeout_s: Annotated[float, Field(ge=0)] = 0.5
+    decel: PosFloat = 2.0
+    max_jerk: PosFloat = 2.5
+
+
+class FailSafeConfig(_Strict):
+    plant: PlantFailSafe = PlantFailSafe()
+    ecu: EcuFailSafe = EcuFailSafe()
+
+
 class TimingConfig(_Strict):
     mode: Literal["lockstep", "realtime"] = "lockstep"
     speedup: PosFloat = 1.0
@@ -148,6 +338,8 @@ class Scenario(_Strict):
     channel: ChannelConfig = ChannelConfig()
     bus: BusConfig = BusConfig()
     timing: TimingConfig = TimingConfig()
+    faults: tuple[FaultConfig, ...] = ()
+    failsafe: FailSafeConfig = FailSafeConfig()
     dbc: Path = Path("../dbc/platoon.dbc")
     output_dir: Path = Path("runs")
 
@@ -162,6 +354,8 @@ class Scenario(_Strict):
                 raise ValueError(f"{where}.dst: vehicle {o.dst} does not exist (followers: {n})")
             if o.src is not None and o.dst is not None and o.dst - o.src not in (1, 2):
                 raise ValueError(f"{where}: no V2V link {o.src} -> {o.dst} (links go to the next two followers)")
+        for i, f in enumerate(self.faults):
+            check_fault(f, n, self.timing.mode, f"faults.{i}")
         lead = self.leader.lead_in
         if lead is not None and abs(round(lead.duration / self.dt) * self.dt - lead.duration) > 1e-9:
             raise ValueError(f"leader.lead_in.duration: {lead.duration} s is not a whole number of steps "
@@ -186,6 +380,40 @@ class Scenario(_Strict):
         return int(round(duration / self.dt))
 
 
+def check_fault(f, followers: int, timing: str, where: str = "fault") -> None:
+    """The checks of a fault that need the platoon: vehicles, links, messages, nodes exist."""
+    import re
+
+    n = followers
+    if getattr(f, "vehicle", None) is not None and f.vehicle > n:
+        raise ValueError(f"{where}.vehicle: vehicle {f.vehicle} does not exist (followers: {n})")
+    src, dst = getattr(f, "src", None), getattr(f, "dst", None)
+    if src is not None and src > n:
+        raise ValueError(f"{where}.src: vehicle {src} does not exist (followers: {n})")
+    if dst is not None and dst > n:
+        raise ValueError(f"{where}.dst: vehicle {dst} does not exist (followers: {n})")
+    if src is not None and dst is not None and dst - src not in (1, 2):
+        raise ValueError(f"{where}: no V2V link {src} -> {dst} (links go to the next two followers)")
+    if f.kind == "v2v_delay" and timing != "realtime":
+        raise ValueError(f"{where}: v2v_delay needs timing.mode realtime (lockstep has no wall clock to delay on)")
+    if f.kind in ("frame_corrupt", "frame_drop"):
+        m = re.fullmatch(r"([A-Za-z0-9]+_[A-Za-z0-9]+)_(\d+)", f.message)
+        if m is None or m.group(1) not in FRAME_FAULT_MESSAGES:
+            raise ValueError(f"{where}.message: {f.message!r} is not one of "
+                             f"{', '.join(p + '_<i>' for p in FRAME_FAULT_MESSAGES)}")
+        base, i = m.group(1), int(m.group(2))
+        lo = 0 if base == "V2V_BSM" else 1
+        if not lo <= i <= n:
+            raise ValueError(f"{where}.message: {f.message} does not exist (followers: {n})")
+        if f.kind == "frame_corrupt" and not FRAME_FAULT_MESSAGES[base]:
+            raise ValueError(f"{where}.message: {f.message} has no E2E CRC, so corruption would go undetected; "
+                             "corrupt ECU_AccelCmd_<i> or V2V_BSM_<j>")
+    if f.kind == "node_bus_off":
+        m = re.fullmatch(r"ecu(\d+)", f.node)
+        if f.node != "channel" and (m is None or not 1 <= int(m.group(1)) <= n):
+            raise ValueError(f"{where}.node: {f.node!r} is not channel or ecu1..ecu{n}")
+
+
 def _format_error(exc: ValidationError) -> str:
     err = exc.errors()[0]
     loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in _UNION_TAGS))
@@ -199,7 +427,7 @@ def _format_error(exc: ValidationError) -> str:
     return f"{loc}: {msg}" if loc else msg
 
 
-_UNION_TAGS = {"perfect", "bernoulli", "distance", "gilbert_elliott"}
+_UNION_TAGS = {"perfect", "bernoulli", "distance", "gilbert_elliott", *FAULT_KINDS}
 
 
 def parse_scenario(data: Any, base_dir: Path, source: str = "<scenario>") -> Scenario:

@@ -6,6 +6,14 @@ steps the run.  The nodes are forked from this process (the code and the DBC are
 already loaded, so a node starts in milliseconds) and each asks Linux to end it
 when the supervisor dies.  On completion, Ctrl-C, a node crash or a timeout
 every process is shut down (SIGTERM, then SIGKILL) and the reason reported.
+
+Process faults (``ecu_crash``, ``ecu_hang``, ``ecu_restart``, ``babbling_node``,
+``node_bus_off``) are the supervisor's: in lockstep the plant pauses before each
+of their edges and the supervisor kills, stops, continues, restarts or cuts the
+process, then lets the plant go on; in real time it acts half a period before
+the step on the plant's clock.  :meth:`Supervisor.start`, :meth:`advance`,
+:meth:`inject` and :meth:`finish` let a test drive a lockstep run
+(:mod:`ecusim.testing`); :meth:`run` is all of them for ``ecu-sim up``.
 """
 
 from __future__ import annotations
@@ -33,7 +41,8 @@ _CTX = mp.get_context("fork")
 
 
 def _child(name: str, target, conn: Connection) -> None:
-    """Entry point of a forked node: die with the supervisor, end on SIGTERM, report through conn."""
+    """Entry point of a forked node: die with the supervisor, end on SIGTERM, report through conn
+    (and take control messages from it: :class:`ecusim.nodes.Control`)."""
     die_with_parent()
     set_process_name(f"ecu-sim-{name}")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
@@ -47,7 +56,7 @@ def _child(name: str, target, conn: Connection) -> None:
     status = nodes.EXIT_ERROR
     try:
         with stop_on_signals(signal.SIGTERM):
-            status = target(report=report)
+            status = target(report=report, **({"control": nodes.Control(conn)} if _takes_control(target) else {}))
     except Stop:
         status = 128 + signal.SIGTERM
     except Exception as exc:  # a node that crashes reports one line, then exits non-zero
@@ -66,6 +75,12 @@ def _child(name: str, target, conn: Connection) -> None:
     os._exit(status)
 
 
+def _takes_control(target) -> bool:
+    import inspect
+
+    return "control" in inspect.signature(target).parameters
+
+
 @dataclass
 class Node:
     name: str
@@ -75,6 +90,14 @@ class Node:
     exitcode: int | None = None
     last: dict = field(default_factory=dict)
     cpu_s: float | None = None
+    expected_exit: bool = False  # killed or stopped on purpose (a fault), not a crash
+    bus_off: bool = False
+
+    def tell(self, msg: dict) -> None:
+        try:
+            self.conn.send(msg)
+        except (BrokenPipeError, OSError):
+            pass
 
 
 class RunFailed(Exception):
@@ -88,18 +111,30 @@ class Supervisor:
         self.live, self.figures = live, figures
         self.timeout_s, self.start_timeout_s, self.step_timeout_s = timeout_s, start_timeout_s, step_timeout_s
         self.nodes: dict[str, Node] = {}
+        self.retired: list[Node] = []  # processes a fault ended and replaced (ecu_restart)
         self.events: list[dict] = []
         self.bus_cfg: BusConfig = sc.bus
+        from ecusim.faults import FaultPlan
+
+        self.plan = FaultPlan(sc)
+        self.injected: list[tuple[dict, int]] = []  # (fault, step) added while running
+        self.paused_at: int | None = None
+        self.stop_at: int | None = None  # a test's next stop (lockstep)
+        self.clock: tuple[float, float] | None = None  # real time: the plant's (t0, period)
+        self.done_edges: set[tuple[int, str]] = set()
+        self.status: int | None = None
 
     # ---- processes -----------------------------------------------------------------------
 
     def _spawn(self, name: str, target, *args, **kwargs) -> Node:
-        recv_end, send_end = _CTX.Pipe(duplex=False)
+        recv_end, send_end = _CTX.Pipe(duplex=True)
         proc = _CTX.Process(target=_child, args=(name, functools.partial(target, *args, **kwargs), send_end),
                             name=f"ecu-sim {name}")
         proc.start()
         send_end.close()
         node = Node(name, proc, recv_end)
+        if name in self.nodes:
+            self.retired.append(self.nodes[name])
         self.nodes[name] = node
         self.events.append({"t_wall": self._wall(), "event": "process_start", "node": name, "pid": proc.pid})
         return node
@@ -139,7 +174,14 @@ class Supervisor:
         ev = msg.get("event")
         if ev == "ready":
             node.ready = True
+            node.bus_off = False
             node.last = msg
+        elif ev == "bus_off":
+            node.bus_off = True
+        elif ev == "pause":
+            self.paused_at = msg["step"]
+        elif ev == "clock":
+            self.clock = (msg["t0"], msg["period"])
         elif ev == "progress":
             if self.display:
                 self.display.update(msg)
@@ -154,6 +196,12 @@ class Supervisor:
     def _stop_all(self) -> None:
         """SIGTERM every node still running (the hub last, so the others never see it vanish),
         SIGKILL what has not ended 3 s later; record how each ended."""
+        for n in self.nodes.values():
+            if n.exitcode is None and n.proc.pid is not None:
+                try:
+                    os.kill(n.proc.pid, signal.SIGCONT)  # a stopped (ecu_hang) process must run to end
+                except ProcessLookupError:
+                    pass
         nodes_first = [n for n in self.nodes.values() if n.name != "hub"]
         hub = [n for n in self.nodes.values() if n.name == "hub"]
         for group in (nodes_first, hub):
@@ -211,64 +259,220 @@ class Supervisor:
 
     def run(self) -> tuple[int, str]:
         """Run to the end; returns (exit status, one-line reason)."""
+        self.start(live=self.live)
+        if self.status is None:
+            self.advance()
+        return self.finish()
+
+    def start(self, live: bool = False, hold: bool = False) -> None:
+        """Start the bus and every node; with ``hold`` the plant pauses before step 0 (lockstep)."""
         sc = self.sc
         self._t0 = time.monotonic()
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.display = _Display(sc, nodes.bitrate(self.codec)) if self.live else None
-        status, reason = 1, "unknown"
+        self.display = _Display(sc, nodes.bitrate(self.codec)) if live else None
+        self._stop_signals = stop_on_signals(signal.SIGTERM)
+        self._stop_signals.__enter__()
         try:
-            with stop_on_signals(signal.SIGTERM):
-                self._start_bus()
-                codec, cfg = self.codec, self.bus_cfg
-                self._spawn("recorder", nodes.run_recorder, sc, cfg, codec, self.folder / "bus.log")
-                self._wait_ready(["recorder"])
-                self._spawn("channel", nodes.run_channel, sc, cfg, codec)
-                for i in range(1, sc.platoon.followers + 1):
-                    self._spawn(f"ecu{i}", nodes.run_ecu, sc, i, cfg, codec)
-                self._wait_ready(list(self.nodes))
-                plant = self._spawn("plant", nodes.run_plant, sc, cfg, codec, self.folder,
-                                    step_timeout=self.step_timeout_s, figures=self.figures)
-                if self.display:
-                    self.display.start()
-                deadline = time.monotonic() + self.timeout_s
-                while plant.exitcode is None:
-                    crashed = [n for n in self.nodes.values() if n is not plant and n.exitcode not in (None, 0)]
-                    if crashed:
-                        raise RunFailed(self._exit_text(crashed[0]))
-                    if time.monotonic() > deadline:
-                        raise RunFailed(f"timeout: the run did not end within {self.timeout_s:g} s")
-                    self._pump(0.1)
-                if plant.exitcode != 0:
-                    raise RunFailed(self._exit_text(plant))
-                # every other node ends by itself on the end-of-run SIM_Sync
-                others = [n for n in self.nodes.values() if n.name != "hub"]
-                end = time.monotonic() + 5.0
-                while any(n.exitcode is None for n in others) and time.monotonic() < end:
-                    self._pump(0.1)
-                late = [n.name for n in others if n.exitcode is None]
-                bad = [n for n in self.nodes.values() if n.exitcode not in (None, 0)]
-                if bad:
-                    raise RunFailed(self._exit_text(bad[0]))
-                status, reason = 0, "complete" + (f" (stopped {', '.join(late)})" if late else "")
-        except RunFailed as exc:
-            status, reason = 1, str(exc)
-        except Exception as exc:
+            self._start_bus()
+            codec, cfg = self.codec, self.bus_cfg
+            self._spawn("recorder", nodes.run_recorder, sc, cfg, codec, self.folder / "bus.log")
+            self._wait_ready(["recorder"])
+            self._spawn("channel", nodes.run_channel, sc, cfg, codec)
+            for i in range(1, sc.platoon.followers + 1):
+                self._spawn(f"ecu{i}", nodes.run_ecu, sc, i, cfg, codec)
+            self._wait_ready(list(self.nodes))
+            self.plant = self._spawn("plant", nodes.run_plant, sc, cfg, codec, self.folder,
+                                     step_timeout=self.step_timeout_s, figures=self.figures,
+                                     pauses=(0,) if hold else ())
+            if self.display:
+                self.display.start()
+            self._deadline = time.monotonic() + self.timeout_s
+        except BaseException as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        """Turn what ended the run into (status, reason); re-raise what is a bug."""
+        if isinstance(exc, RunFailed):
+            self.status, self.reason = 1, str(exc)
+        elif isinstance(exc, KeyboardInterrupt):
+            self.status, self.reason = 130, "interrupted (Ctrl-C)"
+        elif isinstance(exc, Stop):
+            self.status, self.reason = 143, "terminated (SIGTERM)"
+        else:
             from bus.factory import BusUnavailable
             from bus.hub import HubError
 
             if not isinstance(exc, (BusUnavailable, HubError)):
-                raise
-            status, reason = 1, str(exc)
-        except KeyboardInterrupt:
-            status, reason = 130, "interrupted (Ctrl-C)"
-        except Stop:
-            status, reason = 143, "terminated (SIGTERM)"
-        finally:
+                self.status, self.reason = 1, f"{type(exc).__name__}: {exc}"
+                self.finish()
+                raise exc
+            self.status, self.reason = 1, str(exc)
+
+    def advance(self, until_step: int | None = None) -> int | None:
+        """Let the run go on until the plant pauses before ``until_step`` (lockstep; returns the
+        step) or the run ends (returns None; :attr:`status` is then set)."""
+        plant = self.plant
+        if until_step is not None:
+            self.stop_at = until_step
+            if self.paused_at is not None and until_step > self.paused_at:
+                plant.tell({"op": "pause_at", "step": until_step})
+        try:
+            while plant.exitcode is None:
+                if self.paused_at is not None:
+                    k = self.paused_at
+                    self._process_faults(k)
+                    if self.stop_at is not None and k >= self.stop_at:
+                        return k
+                    self.paused_at = None
+                    plant.tell({"op": "go"})
+                if self.clock is not None:
+                    self._realtime_faults()
+                crashed = [n for n in self.nodes.values()
+                           if n is not plant and n.exitcode not in (None, 0) and not n.expected_exit]
+                if crashed:
+                    raise RunFailed(self._exit_text(crashed[0]))
+                if time.monotonic() > self._deadline:
+                    raise RunFailed(f"timeout: the run did not end within {self.timeout_s:g} s")
+                self._pump(0.02 if self.clock is not None else 0.1)
+            if plant.exitcode != 0:
+                raise RunFailed(self._exit_text(plant))
+            # every other node ends by itself on the end-of-run SIM_Sync
+            others = [n for n in self.nodes.values() if n.name not in ("hub", "babbler") and n.exitcode is None]
+            end = time.monotonic() + 5.0
+            while any(n.exitcode is None for n in others) and time.monotonic() < end:
+                self._pump(0.1)
+            late = [n.name for n in others if n.exitcode is None]
+            bad = [n for n in self.nodes.values() if n.exitcode not in (None, 0) and not n.expected_exit]
+            if bad:
+                raise RunFailed(self._exit_text(bad[0]))
+            self.status, self.reason = 0, "complete" + (f" (stopped {', '.join(late)})" if late else "")
+        except BaseException as exc:
+            self._fail(exc)
+        return None
+
+    def end_early(self) -> None:
+        """At a pause: end the run here (the plant writes what ran)."""
+        if self.paused_at is not None and self.plant.exitcode is None:
+            self.plant.tell({"op": "end"})
+            self.paused_at = None
+            self.stop_at = None
+            self.advance()
+
+    def inject(self, fault) -> dict:
+        """At a pause (lockstep): add a fault starting with the paused step unless it says when;
+        every node gets it before the step runs, a process fault acts now."""
+        k = self.paused_at
+        if k is None:
+            raise RunFailed("inject: the run is not paused (lockstep runs pause at advance(until_step))")
+        a = self.plan.add(fault, now=k)
+        data = a.fault.model_dump(mode="json", exclude_none=True)
+        self.injected.append((data, k))
+        for n in self.nodes.values():
+            if n.exitcode is None and n.name not in ("hub", "recorder", "babbler"):
+                n.tell({"op": "fault", "fault": data, "now": k})
+        self._process_faults(k)
+        return a.describe()
+
+    def finish(self) -> tuple[int, str]:
+        """Stop every process, complete the run folder; returns (exit status, one-line reason)."""
+        if self.status is None:
+            self.status, self.reason = 1, "ended before the run was complete"
+        try:
             if self.display:
                 self.display.stop()
             self._stop_all()
-            self._finish_folder(status, reason)
-        return status, reason
+            self._finish_folder(self.status, self.reason)
+        finally:
+            stop = getattr(self, "_stop_signals", None)
+            if stop is not None:
+                self._stop_signals = None
+                stop.__exit__(None, None, None)
+        return self.status, self.reason
+
+    # ---- process faults ------------------------------------------------------------------
+
+    def _realtime_faults(self) -> None:
+        """Real time: act on each process-fault edge half a period before its step goes out."""
+        t0, period = self.clock
+        now = time.monotonic()
+        for k in sorted(self.plan.process_edges()):
+            if now >= t0 + (k - 0.5) * period:
+                self._process_faults(k)
+
+    def _process_faults(self, k: int) -> None:
+        from ecusim.faults import PROCESS_KINDS
+
+        for a, phase in self.plan.edges(k):
+            if a.kind not in PROCESS_KINDS or (a.index, phase) in self.done_edges:
+                continue
+            self.done_edges.add((a.index, phase))
+            f = a.fault
+            ev = {"t_wall": self._wall(), "step": k, "t": round(k * self.sc.dt, 6), "fault": a.index, "kind": a.kind}
+            if a.kind in ("ecu_crash", "ecu_restart") and phase == "start":
+                node = self.nodes[f"ecu{f.vehicle}"]
+                node.expected_exit = True
+                self._signal(node, signal.SIGKILL)
+                node.proc.join(5.0)
+                self._pump(0.0)
+                self.events.append({**ev, "event": "process_kill", "node": node.name, "pid": node.proc.pid})
+            elif a.kind == "ecu_restart":  # end of the downtime: a new process
+                name = f"ecu{f.vehicle}"
+                sc = self.sc
+                node = self._spawn(name, nodes.run_ecu, sc, f.vehicle, self.bus_cfg, self.codec,
+                                   injected=list(self.injected))
+                self._wait_ready([name])
+                self.events.append({**ev, "event": "process_restart", "node": name, "pid": node.proc.pid})
+            elif a.kind == "ecu_hang":
+                node = self.nodes[f"ecu{f.vehicle}"]
+                sig = signal.SIGSTOP if phase == "start" else signal.SIGCONT
+                self._signal(node, sig)
+                self.events.append({**ev, "event": "process_stop" if phase == "start" else "process_continue",
+                                    "node": node.name, "pid": node.proc.pid})
+            elif a.kind == "node_bus_off":
+                node = self.nodes[f.node]
+                if phase == "start":
+                    node.tell({"op": "bus_off"})
+                    self._wait(lambda: node.bus_off, node, "bus off")
+                else:
+                    node.ready = False
+                    node.tell({"op": "bus_on"})
+                    self._wait_ready([node.name])
+                self.events.append({**ev, "event": f"bus_{'off' if phase == 'start' else 'on'}", "node": node.name})
+            elif a.kind == "babbling_node":
+                if phase == "start":
+                    rate = f.rate_hz or self._bus_capacity()
+                    node = self._spawn("babbler", nodes.run_babbler, self.bus_cfg, f.frame_id, rate)
+                    self._wait_ready(["babbler"])
+                    self.events.append({**ev, "event": "babbler_start", "node": "babbler", "frame_id": f.frame_id,
+                                        "rate_hz": rate, "pid": node.proc.pid})
+                else:
+                    node = self.nodes["babbler"]
+                    node.expected_exit = True
+                    node.proc.terminate()
+                    self._wait(lambda: node.exitcode is not None, node, "babbler stop")
+                    self.events.append({**ev, "event": "babbler_stop", "node": "babbler",
+                                        "frames": node.last.get("frames")})
+
+    def _bus_capacity(self) -> float:
+        """8-byte standard frames per second the DBC's bitrate carries (worst-case stuffing)."""
+        from bus.stats import frame_bits
+
+        return nodes.bitrate(self.codec) / frame_bits(8, False)
+
+    def _signal(self, node: Node, sig: int) -> None:
+        try:
+            os.kill(node.proc.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    def _wait(self, cond, node: Node, what: str, timeout: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not cond():
+            if node.exitcode is not None and not node.expected_exit:
+                raise RunFailed(f"during {what}, " + self._exit_text(node))
+            if time.monotonic() > deadline:
+                raise RunFailed(f"{what}: {node.name} did not answer within {timeout:g} s")
+            self._pump(0.05)
 
     def _finish_folder(self, status: int, reason: str) -> None:
         """Add the supervisor's events and the bus statistics to what the plant wrote."""
@@ -281,6 +485,13 @@ class Supervisor:
         summary["run"] = {"status": status, "reason": reason, "wall_s": self._wall(),
                           "processes": {n.name: {"pid": n.proc.pid, "exitcode": n.exitcode, "cpu_s": n.cpu_s}
                                         for n in self.nodes.values()}}
+        if self.retired:
+            summary["run"]["replaced_processes"] = [{"node": n.name, "pid": n.proc.pid, "exitcode": n.exitcode}
+                                                    for n in self.retired]
+        if self.plan:
+            from ecusim.faults import describe
+
+            summary["faults"] = describe(self.plan)
         hub = self.nodes.get("hub")
         if hub is not None and "stats" in hub.last:
             st = hub.last["stats"]

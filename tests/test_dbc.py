@@ -36,10 +36,10 @@ def test_committed_file_loads_strict_and_covers_32_followers(db):
         assert f"V2V_Rx_{i - 1}_{i}" in names
         if i >= 2:
             assert f"V2V_Rx_{i - 2}_{i}" in names
-    assert {"SIM_Sync", "CHAN_Done", "V2V_BSM_0"} <= names
+    assert {"SIM_Sync", "CHAN_Done", "SIM_Fault", "PLANT_CmdMonitor", "V2V_BSM_0"} <= names
     assert "V2V_Rx_-1_1" not in names
-    # 2 sync + 4 per follower + (N + 1) BSMs + (2N - 1) forwards
-    assert len(db.messages) == 2 + 4 * N + (N + 1) + (2 * N - 1)
+    # 2 sync + SIM_Fault + PLANT_CmdMonitor + 4 per follower + (N + 1) BSMs + (2N - 1) forwards
+    assert len(db.messages) == 4 + 4 * N + (N + 1) + (2 * N - 1)
     assert [n.name for n in db.nodes] == ["PLANT", "CHANNEL"] + [f"ECU_{i}" for i in range(1, N + 1)]
 
 
@@ -75,13 +75,13 @@ def test_cli(tmp_path, capsys):
 def test_small_platoons_round_trip_strict(n):
     db = dbcgen.build_database(n)
     again = cantools.database.load_string(db.as_dbc_string(), database_format="dbc", strict=True)
-    assert len(again.messages) == 2 + 4 * n + (n + 1) + (2 * n - 1)
+    assert len(again.messages) == 4 + 4 * n + (n + 1) + (2 * n - 1)
 
 
 def test_63_followers_fit_the_id_plan():
     db = dbcgen.build_database(63)  # Database(strict=True) checks every layout
     ids = [m.frame_id for m in db.messages]
-    assert len(ids) == len(set(ids)) and max(ids) == 0x600 + 63
+    assert len(ids) == len(set(ids)) and max(ids) == 0x640 and 0x600 + 63 in ids
     assert db.get_message_by_name("V2V_Rx_61_63").frame_id == 0x4FF
     assert max(m.frame_id for m in db.messages if m.name.startswith("V2V_")) == 0x4FF
 
@@ -104,11 +104,11 @@ def test_ids_unique_standard_and_prioritised(db):
         return [m.frame_id for m in db.messages if m.name.startswith(prefixes)]
 
     order = [
-        group(("SIM_Sync", "CHAN_Done")),
+        group(("SIM_Sync", "CHAN_Done", "SIM_Fault")),
         group(("ECU_AccelCmd_",)),
         group(("PLANT_Radar_", "PLANT_Ego_")),
         group(("V2V_",)),
-        group(("ECU_Status_",)),
+        group(("ECU_Status_", "PLANT_CmdMonitor")),
     ]
     assert sum(len(g) for g in order) == len(db.messages)
     for higher, lower in zip(order, order[1:]):
@@ -135,7 +135,8 @@ def test_known_ids(db, name, frame_id):
 def test_cycle_time_and_send_type(db):
     for m in db.messages:
         assert m.cycle_time == 100, m.name
-        assert m.send_type in ("Cyclic", "CyclicIfActive"), m.name
+        event_driven = m.name in ("SIM_Fault", "PLANT_CmdMonitor")  # sent when a fault or fallback acts
+        assert m.send_type in (("Spontaneous",) if event_driven else ("Cyclic", "CyclicIfActive")), m.name
     assert db.get_message_by_name("SIM_Sync").send_type == "Cyclic"
 
 
@@ -197,7 +198,10 @@ def test_message_signal_sets(db):
 
     assert names("ECU_AccelCmd_9") == {"CRC", "Counter", "AccelCmd"}
     assert names("V2V_BSM_9") == names("V2V_Rx_8_9") == {"CRC", "Counter", "Position", "Accel"}
-    assert names("ECU_Status_9") == {"Mode", "Alpha", "Beta", "Counter", "SpacingError", "RejectedFrames", "Step"}
+    assert names("ECU_Status_9") == {"Mode", "Alpha", "Beta", "Counter", "SpacingError", "RejectedFrames", "Step",
+                                     "RadarHold", "EgoHold", "Transfer"}
+    assert names("SIM_Fault") == {"Index", "Kind", "Phase", "Target", "Step"}
+    assert names("PLANT_CmdMonitor") == {"Vehicle", "State", "MissingSteps", "RejectedCmds", "Applied", "Step"}
 
 
 def test_units_on_physical_signals(db):

@@ -1,0 +1,294 @@
+"""The fault plan of a run: which fault acts at which step, as a pure, deterministic object.
+
+Every node (plant, channel, ECUs) and the twin hold the same :class:`FaultPlan`,
+built from the scenario's ``faults:`` list; a fault injected while a lockstep
+run is paused is added to every copy before the next step starts, so all of
+them agree on every step.  The plan answers the questions each node asks:
+
+* plant: is follower i's ECU silent at step k (do not wait for its frames);
+  the radar of follower i at step k (dropout, noise); frame faults on the
+  frames it sends; the faults that start or end at step k (``SIM_Fault``);
+* channel: which senders' BSMs to expect; extra link losses (link_down,
+  v2v_blackout, burst_loss); the V2V delay (real time);
+* ECU: frame faults on its own frames.
+
+Randomness (bit positions of ``frame_corrupt``, ``radar_noise``, the
+``burst_loss`` episode) comes from generators seeded with (scenario seed,
+fault index, ...), never from the channel's stream, so adding a fault does not
+change the losses the run would have had without it.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from bus import loss
+from ecusim.scenario import FaultConfig, Scenario, check_fault, parse_fault
+
+#: SIM_Fault Kind values (the DBC's choices)
+KIND_CODES = {"link_down": 1, "v2v_blackout": 2, "burst_loss": 3, "v2v_delay": 4, "ecu_crash": 5, "ecu_hang": 6,
+              "ecu_restart": 7, "frame_corrupt": 8, "frame_drop": 9, "babbling_node": 10, "node_bus_off": 11,
+              "radar_dropout": 12, "radar_noise": 13}
+#: faults the supervisor carries out on processes (the plant pauses at their edges in lockstep)
+PROCESS_KINDS = ("ecu_crash", "ecu_hang", "ecu_restart", "babbling_node", "node_bus_off")
+
+
+@dataclass(frozen=True)
+class Active:
+    """One fault of the plan with its step window [k0, k1) (k1 None = to the end)."""
+
+    index: int
+    fault: FaultConfig
+    k0: int
+    k1: int | None
+
+    def on(self, k: int) -> bool:
+        return self.k0 <= k and (self.k1 is None or k < self.k1)
+
+    @property
+    def kind(self) -> str:
+        return self.fault.kind
+
+    def target(self) -> str:
+        """What it acts on, for events: 'ecu4', '2->3', 'ECU_AccelCmd_3', 'all links'."""
+        f = self.fault
+        if getattr(f, "vehicle", None) is not None:
+            return f"ecu{f.vehicle}" if f.kind.startswith("ecu") else f"vehicle {f.vehicle}"
+        if getattr(f, "message", None):
+            return f.message
+        if getattr(f, "node", None):
+            return f.node
+        src, dst = getattr(f, "src", None), getattr(f, "dst", None)
+        if src is not None or dst is not None:
+            return f"{'*' if src is None else src}->{'*' if dst is None else dst}"
+        if f.kind == "babbling_node":
+            return f"id 0x{f.frame_id:03X}"
+        return "all links"
+
+    def describe(self) -> dict:
+        return {"fault": self.index, "kind": self.kind, "target": self.target(), "k0": self.k0, "k1": self.k1}
+
+
+class FaultPlan:
+    def __init__(self, sc: Scenario, faults: Iterable[FaultConfig] | None = None) -> None:
+        self.sc = sc
+        self.dt = sc.dt
+        self.followers = sc.platoon.followers
+        self.links = loss.platoon_links(self.followers)
+        self.faults: list[Active] = []
+        self._bursts: dict[int, tuple[loss.GilbertElliott, np.random.Generator, np.ndarray]] = {}
+        for f in sc.faults if faults is None else faults:
+            self._append(f, None)
+
+    # ---- building ------------------------------------------------------------------------
+
+    def add(self, fault: FaultConfig | dict, now: int | None = None) -> Active:
+        """Add a fault (e.g. injected while running); a fault without a start begins at step ``now``."""
+        if isinstance(fault, dict):
+            data = dict(fault)
+            if now is not None and "start" not in data and "at_step" not in data:
+                data["at_step"] = now
+            fault = parse_fault(data)
+        try:
+            check_fault(fault, self.followers, self.sc.timing.mode)
+        except ValueError as exc:
+            from ecusim.scenario import ScenarioError
+
+            raise ScenarioError(str(exc)) from None
+        return self._append(fault, now)
+
+    def _append(self, fault: FaultConfig, now: int | None) -> Active:
+        k0, k1 = fault.window(self.dt)
+        if now is not None and k0 < now:
+            from ecusim.scenario import ScenarioError
+
+            raise ScenarioError(f"fault {fault.kind}: starts at step {k0}, before the current step {now}")
+        a = Active(len(self.faults), fault, k0, k1)
+        self.faults.append(a)
+        if fault.kind == "burst_loss":
+            ge = loss.GilbertElliott(fault.p_good_to_bad, fault.p_bad_to_good, fault.loss_good, fault.loss_bad)
+            mask = np.array([(fault.src is None or s == fault.src) and (fault.dst is None or d == fault.dst)
+                             for s, d in self.links], dtype=bool)
+            self._bursts[a.index] = (ge, np.random.default_rng([self.sc.seed, a.index, 0xB0]), mask)
+        return a
+
+    def __bool__(self) -> bool:
+        return bool(self.faults)
+
+    def of(self, *kinds: str) -> list[Active]:
+        return [a for a in self.faults if a.kind in kinds]
+
+    # ---- edges (events, SIM_Fault frames, lockstep pauses) ---------------------------------
+
+    def edges(self, k: int) -> list[tuple[Active, str]]:
+        """The faults that start ('start') or end ('end') at step k."""
+        out = []
+        for a in self.faults:
+            if a.k0 == k:
+                out.append((a, "start"))
+            if a.k1 == k:
+                out.append((a, "end"))
+        return out
+
+    def process_edges(self) -> set[int]:
+        """Steps at which the supervisor must act on a process (the plant pauses before them)."""
+        steps = set()
+        for a in self.of(*PROCESS_KINDS):
+            steps.add(a.k0)
+            if a.k1 is not None:
+                steps.add(a.k1)
+        return steps
+
+    # ---- ECUs ----------------------------------------------------------------------------
+
+    def ecu_state(self, i: int, k: int) -> str:
+        """'up', 'off' (crashed, restarting, bus-off: receives nothing, runs nothing) or 'hung'
+        (stopped: its frames queue up and are read when it continues; it sends nothing)."""
+        state = "up"
+        name = f"ecu{i}"
+        for a in self.faults:
+            f = a.fault
+            if not a.on(k):
+                continue
+            if f.kind in ("ecu_crash", "ecu_restart") and f.vehicle == i:
+                return "off"
+            if f.kind == "node_bus_off" and f.node == name:
+                return "off"
+            if f.kind == "ecu_hang" and f.vehicle == i:
+                state = "hung"
+        return state
+
+    def ecu_silent(self, i: int, k: int) -> bool:
+        return self.ecu_state(i, k) != "up"
+
+    def ecu_restarts(self, i: int, k: int) -> bool:
+        """A new ECU process for follower i starts with step k."""
+        return any(a.kind == "ecu_restart" and a.fault.vehicle == i and a.k1 == k for a in self.faults)
+
+    def channel_off(self, k: int) -> bool:
+        return any(a.kind == "node_bus_off" and a.fault.node == "channel" and a.on(k) for a in self.faults)
+
+    # ---- frames --------------------------------------------------------------------------
+
+    def dropped(self, message: str, k: int) -> bool:
+        return any(a.kind == "frame_drop" and a.fault.message == message and a.on(k) for a in self.faults)
+
+    def corruption(self, message: str, k: int) -> Active | None:
+        for a in self.faults:
+            if a.kind == "frame_corrupt" and a.fault.message == message and a.on(k):
+                return a
+        return None
+
+    def corrupt(self, a: Active, k: int, data: bytes) -> bytes:
+        """``data`` with ``bits`` distinct bits flipped (positions seeded by fault and step)."""
+        rng = np.random.default_rng([self.sc.seed, a.index, k, 0xC0])
+        nbits = len(data) * 8
+        flip = rng.choice(nbits, size=min(a.fault.bits, nbits), replace=False)
+        b = bytearray(data)
+        for pos in flip.tolist():
+            b[pos // 8] ^= 1 << (pos % 8)
+        return bytes(b)
+
+    def tx(self, message: str, k: int, frame):
+        """The frame as the sender puts it on the bus at step k: None (dropped), corrupted or unchanged."""
+        if not self.faults:
+            return frame
+        if self.dropped(message, k):
+            return None
+        a = self.corruption(message, k)
+        if a is None:
+            return frame
+        import can
+
+        return can.Message(arbitration_id=frame.arbitration_id, data=self.corrupt(a, k, bytes(frame.data)),
+                           is_extended_id=frame.is_extended_id, timestamp=frame.timestamp)
+
+    # ---- channel -------------------------------------------------------------------------
+
+    def bsm_expected(self, j: int, k: int) -> bool:
+        """Whether V2V_BSM_j of step k reaches the bus (the channel waits for the expected ones)."""
+        if j >= 1 and self.ecu_silent(j, k):
+            return False
+        return not self.dropped(f"V2V_BSM_{j}", k)
+
+    def link_mask(self, k: int) -> np.ndarray | None:
+        """Links the faults take down at step k (True = lost), or None; advances the burst episodes,
+        so call it once per step the channel decides."""
+        mask = None
+        for a in self.faults:
+            if not a.on(k):
+                continue
+            f = a.fault
+            m = None
+            if f.kind == "link_down":
+                m = np.array([s == f.src and d == f.dst for s, d in self.links], dtype=bool)
+            elif f.kind == "v2v_blackout":
+                m = np.ones(len(self.links), dtype=bool)
+            elif f.kind == "burst_loss":
+                ge, rng, sel = self._bursts[a.index]
+                m = ~ge.deliver(k, rng, self.links, [0.0] * (self.followers + 1)) & sel
+            if m is not None:
+                mask = m if mask is None else mask | m
+        return mask
+
+    def v2v_delay(self, k: int) -> float:
+        return max((a.fault.delay for a in self.faults if a.kind == "v2v_delay" and a.on(k)), default=0.0)
+
+    # ---- plant sensors -------------------------------------------------------------------
+
+    def radar(self, i: int, k: int, gap: float, rate: float) -> tuple[float, float, int]:
+        """Follower i's radar at step k after the sensor faults: (range, range rate, valid)."""
+        valid = 1
+        for a in self.faults:
+            f = a.fault
+            if getattr(f, "vehicle", None) != i or not a.on(k):
+                continue
+            if f.kind == "radar_dropout":
+                return 0.0, 0.0, 0
+            if f.kind == "radar_noise":
+                z = np.random.default_rng([self.sc.seed, a.index, k, 0xA0]).standard_normal(2)
+                gap = max(0.0, gap + f.sigma_range * float(z[0]))
+                rate = rate + f.sigma_rate * float(z[1])
+        return gap, rate, valid
+
+    def has_radar_faults(self) -> bool:
+        return bool(self.of("radar_dropout", "radar_noise"))
+
+
+def node_of_message(message: str) -> str:
+    """Which node sends ``message``: 'plant', 'channel' or 'ecuN'."""
+    m = re.fullmatch(r"(ECU_AccelCmd|ECU_Status|V2V_BSM)_(\d+)", message)
+    if m is None or (m.group(1) == "V2V_BSM" and m.group(2) == "0"):
+        return "plant"
+    return f"ecu{int(m.group(2))}"
+
+
+def describe(plan: FaultPlan) -> list[dict]:
+    return [a.describe() for a in plan.faults]
+
+
+def fault_events(plan: FaultPlan, k: int) -> list[dict]:
+    """``fault_start`` / ``fault_end`` events of step k (the plant and the twin record them)."""
+    t = round(k * plan.dt, 6)
+    return [{"t": t, "step": k, "event": f"fault_{phase}", **a.describe()} for a, phase in plan.edges(k)]
+
+
+def sim_fault_values(a: Active, phase: str, k: int) -> dict:
+    """Signal values of the SIM_Fault frame that announces an edge of fault ``a``."""
+    f = a.fault
+    target = getattr(f, "vehicle", None)
+    if target is None and getattr(f, "message", None):
+        target = 0xF000 | int(re.search(r"\d+$", f.message).group())  # message's vehicle, flagged
+    if target is None and getattr(f, "node", None):
+        target = 0 if f.node == "channel" else int(f.node[3:])
+    if target is None:
+        target = getattr(f, "dst", None)
+    return {"Index": a.index & 0xFF, "Kind": KIND_CODES[f.kind], "Phase": 1 if phase == "start" else 2,
+            "Target": 0xFFFF if target is None else target, "Step": k & 0xFFFF}
+
+
+__all__: Sequence[str] = ("FaultPlan", "Active", "KIND_CODES", "PROCESS_KINDS", "fault_events", "node_of_message")

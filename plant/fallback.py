@@ -1,0 +1,68 @@
+"""The plant's command monitor: what a follower's actuator does when its command is missing.
+
+Pure, shared by the plant process and the twin.  Per follower and step, a valid
+command is applied as is.  Without one (the ECU is silent, its frame was dropped
+or failed the E2E check, or came too late in real time):
+
+1. **hold**: the last applied acceleration is held for ``hold_s`` (the command timeout);
+2. **decel**: then the acceleration ramps at ``jerk`` to ``-decel`` (a comfortable
+   braking), and is limited so the vehicle stops at standstill instead of reversing;
+3. when a valid command comes back it is applied; the ECU's bumpless transfer
+   (:mod:`ecu.logic`) starts that command from the applied value.
+
+Each transition is returned as an event, and the monitor's state is what the
+plant sends in ``PLANT_CmdMonitor``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from ecu.logic import ramp
+
+OK, HOLD, DECEL = 0, 1, 2
+STATE_NAMES = {OK: "OK", HOLD: "HOLD", DECEL: "DECEL"}
+
+
+class CommandMonitor:
+    def __init__(self, followers: int, T: float, hold_s: float, decel: float, jerk: float) -> None:
+        self.n = followers
+        self.T = T
+        self.hold_steps = int(round(hold_s / T))
+        self.decel = decel
+        self.du = jerk * T
+        self.applied = [0.0] * followers  # last applied acceleration per follower
+        self.missing = [0] * followers  # consecutive steps without a valid command
+        self.state = [OK] * followers
+
+    def apply(self, k: int, u: Sequence[float | None], v: Sequence[float]) -> tuple[list[float], list[dict]]:
+        """Accelerations to apply over step k for commands ``u`` (None = missing) at speeds ``v``
+        (v[i-1] = follower i's), and the events of the transitions."""
+        T, events = self.T, []
+        t = round(k * T, 6)
+        out = self.applied
+        for j in range(self.n):
+            uj = u[j]
+            if uj is not None:
+                if self.state[j] != OK:
+                    events.append({"t": t, "step": k, "event": "command_restored", "vehicle": j + 1,
+                                   "missing_steps": self.missing[j], "applied": uj})
+                self.state[j], self.missing[j] = OK, 0
+                out[j] = uj
+                continue
+            self.missing[j] += 1
+            if self.missing[j] <= self.hold_steps:
+                if self.state[j] == OK:
+                    self.state[j] = HOLD
+                    events.append({"t": t, "step": k, "event": "command_missing", "vehicle": j + 1,
+                                   "held_u": out[j]})
+                continue  # hold: out[j] unchanged
+            if self.state[j] == OK:  # no hold time: straight to braking
+                events.append({"t": t, "step": k, "event": "command_missing", "vehicle": j + 1, "held_u": out[j]})
+            if self.state[j] != DECEL:
+                events.append({"t": t, "step": k, "event": "fallback_decel", "vehicle": j + 1,
+                               "from_u": out[j], "decel": self.decel})
+                self.state[j] = DECEL
+            a = ramp(out[j], -self.decel, self.du)
+            out[j] = max(a, -v[j] / T)  # brake to standstill, never reverse
+        return list(out), events
