@@ -210,8 +210,10 @@ def run_babbler(bus_cfg: BusConfig, frame_id: int, rate_hz: float, report: Repor
     except BusLost as exc:
         report("exit", node="babbler", reason=f"bus lost: {exc}", frames=sent)
         return EXIT_BUS_LOST
+    except Stop:
+        report("exit", node="babbler", reason="stopped", frames=sent)
+        raise
     finally:
-        report("babbled", frames=sent)
         bus.shutdown()
 
 
