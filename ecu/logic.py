@@ -41,7 +41,7 @@ class FailSafeParams:
     max_jerk: float = 2.5  # m/s^3
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class EcuOutput:
     u: float  # command sent, m/s^2 (quantised)
     mode: int  # Mode value 0..3, or FAULT

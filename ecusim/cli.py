@@ -47,7 +47,20 @@ def _headline(s: dict) -> str:
     return (f"{s['steps']} steps ({s['sim_time_s']:.1f} s simulated) in {s['wall_time_s']:.2f} s wall, "
             f"{s['real_time_factor']:.0f}x real time; last follower: spacing error max "
             f"{last['spacing_error_max_abs_m']:.2f} m, std {last['spacing_error_std_m']:.3f} m; "
-            f"min gap {worst_gap:.2f} m; collisions {s['collisions']}")
+            f"min gap {worst_gap:.2f} m; collisions {s['collisions']}" + _fault_line(s))
+
+
+def _fault_line(s: dict) -> str:
+    fs = s.get("failsafe")
+    if not s.get("faults") and not fs:
+        return ""
+    vehicles = [v for v in (fs or {}).get("vehicles", []) if v["command_missing"] or v["fault_steps"]]
+    parts = [f"{len(s.get('faults', []))} faults"] if s.get("faults") else []
+    if vehicles:
+        parts.append("command fallback for vehicle " + ", ".join(str(v["vehicle"]) for v in vehicles))
+    if fs and fs.get("crc_rejected_commands"):
+        parts.append(f"{fs['crc_rejected_commands']} commands failed E2E")
+    return "\n" + "; ".join(parts) + " (events.jsonl)" if parts else ""
 
 
 def cmd_twin(args: argparse.Namespace, note: str | None = None) -> int:

@@ -280,8 +280,7 @@ def load_run(folder: Path, codec):
     import yaml
 
     from bus import loss
-    from ecu.controller import Mode
-    from ecusim.twin import LEADER_MODE, RunResult, mode_switch_events
+    from ecusim.twin import MODE_NAMES, RunResult, mode_switch_events
 
     folder = Path(folder)
     sc = parse_scenario(yaml.safe_load((folder / "scenario.yaml").read_text()), folder, str(folder / "scenario.yaml"))
@@ -293,7 +292,7 @@ def load_run(folder: Path, codec):
     def col(name: str, conv=float, dtype=float) -> np.ndarray:
         return np.array([conv(r[name]) for r in rows], dtype=dtype).reshape(steps, n1)
 
-    names = {m.name: m.value for m in Mode} | {"LEADER": LEADER_MODE}
+    names = {name: value for value, name in MODE_NAMES.items()}
     mode = col("mode", names.__getitem__, np.int8)
     links = loss.platoon_links(sc.platoon.followers)
     summary = json.loads((folder / "summary.json").read_text())

@@ -62,6 +62,10 @@ def summary(r: RunResult) -> dict:
     }
     if r.scenario.faults or any(e["event"].startswith(("fault_", "command_", "fallback_")) for e in r.events):
         out["failsafe"] = failsafe_summary(r)
+    if r.scenario.faults:
+        from ecusim.faults import FaultPlan, describe
+
+        out["faults"] = describe(FaultPlan(r.scenario))
     return out
 
 

@@ -527,6 +527,8 @@ class _Display:
         from rich.table import Table
         from rich.text import Text
 
+        from ecusim.twin import MODE_NAMES
+
         t = Table.grid(padding=(0, 2))
         step, steps = p.get("step", 0), p.get("steps", 0)
         wall = p.get("wall", 0.0)
@@ -538,7 +540,8 @@ class _Display:
         modes = Text("modes ")
         for i, m in enumerate(p.get("modes", []), start=1):
             mode = Mode(m) if m in (0, 1, 2, 3) else None
-            modes.append(f"{i}:{mode.name if mode is not None else '?'} ", style=self.COLORS.get(mode, "white"))
+            name = MODE_NAMES.get(m, "?") if mode is None else mode.name
+            modes.append(f"{i}:{name} ", style=self.COLORS.get(mode, "bold magenta" if name == "FAULT" else "white"))
         t.add_row(modes)
         return t
 

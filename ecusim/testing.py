@@ -270,7 +270,10 @@ class Run:
             if not early:
                 self._twin.step_to(self._twin.steps)
             r = self._twin.result()
-            s = write_run(r, self.folder, {"engine": "twin"}) if self.folder is not None else summary(r)
+            from ecusim.faults import describe
+
+            extra = {"engine": "twin", "faults": describe(self._twin.plan)}
+            s = write_run(r, self.folder, extra) if self.folder is not None else {**summary(r), **extra}
             self.outcome = Outcome.from_result(r, s, self.folder)
         else:
             sup = self._sup

@@ -192,6 +192,7 @@ class Twin:
         sent = [True] * (n + 1)  # BSM j reached the bus this step
         valid = [True] * (n + 1)  # ... and passes its E2E check
         u_cmd: list[float | None] = [None] * n
+        u_prev = [0.0] * n if self.k == 0 else [float(a) for a in A[self.k - 1, 1:]]
         t0 = time.perf_counter()
         for k in range(self.k, k_end):
             faulty = bool(plan)
@@ -208,15 +209,16 @@ class Twin:
             radars = plant.radars()
             for i in range(1, n + 1):
                 gap, rate = radars[i - 1]
-                ego_acc = q_ego_acc(A[k - 1, i]) if k else 0.0
                 if not faulty:
+                    # without faults the applied acceleration is the (already quantised) command
                     out = logics[i].step(k, (q_range(gap), q_rate(rate), 1),
-                                         (q_pos(plant.x[i]), q_speed(plant.v[i]), ego_acc), rx[i][1], rx[i][2])
+                                         (q_pos(plant.x[i]), q_speed(plant.v[i]), u_prev[i - 1]), rx[i][1], rx[i][2])
                     u_cmd[i - 1] = out.u
                     bsm_pos[i] = q_bsm_pos(out.position)
                     bsm_acc[i] = q_bsm_acc(out.u)
                     M[k, i], AL[k, i], BE[k, i], F[k, i] = out.mode, out.alpha, out.beta, out.flags
                     continue
+                ego_acc = q_ego_acc(A[k - 1, i]) if k else 0.0
                 state = plan.ecu_state(i, k)
                 if plan.ecu_restarts(i, k):
                     logics[i] = self._logic(i)  # a new process: nothing of the old one survives
@@ -265,6 +267,7 @@ class Twin:
             if ev:
                 self.events.extend(ev)
             A[k, 1:] = applied
+            u_prev = applied
             plant.advance(applied)
             if progress is not None and (k % 100 == 0 or k == self.steps - 1):
                 progress(k + 1, self.steps)

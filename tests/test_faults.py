@@ -20,10 +20,8 @@ equals the vehicle length).
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -37,30 +35,9 @@ BASE = dict(duration=14.0, platoon={"followers": 6}, channel={"loss": {"model": 
             controller={"L": 7.0})
 
 
-def _processes_named(prefix):
-    found = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if (d / "comm").read_text().strip().startswith(prefix):
-                    found.append(int(d.name))
-            except OSError:
-                pass
-    return found
-
-
 @pytest.fixture(autouse=True)
-def no_orphans():
+def _no_orphans(no_orphans):
     """No process of a run outlives its test (the ecu_sim fixture stops every run)."""
-    before = set(_processes_named("ecu-sim-"))
-    yield
-    deadline = time.monotonic() + 5
-    while set(_processes_named("ecu-sim-")) - before and time.monotonic() < deadline:
-        time.sleep(0.05)
-    left = set(_processes_named("ecu-sim-")) - before
-    for pid in left:
-        os.kill(pid, 9)
-    assert not left, f"processes left behind: {left}"
 
 
 def run(ecu_sim, *faults, engine="lockstep", **kw):
@@ -391,3 +368,31 @@ def test_lockstep_with_faults_equals_the_twin(ecu_sim):
     key = (lambda e: json.dumps(e, sort_keys=True))
     assert sorted(map(key, (e for e in bus.events() if e["event"] in sim_events))) == \
         sorted(map(key, (e for e in twin.events() if e["event"] in sim_events)))
+
+
+def test_process_faults_act_on_the_wall_clock_in_real_time(tmp_path):
+    """Real time: the supervisor acts half a period before the fault's step on the plant's clock."""
+    import yaml
+
+    data = yaml.safe_load(NGSIM.read_text())
+    data.update(duration=3.0, platoon={"followers": 3}, channel={"loss": {"model": "perfect"}},
+                controller={"L": 7.0}, timing={"mode": "realtime", "speedup": 1.0},
+                leader={"profile": str(ROOT / "scenarios/data/ngsim_i80_leader.csv")}, dbc=str(ROOT / "dbc/platoon.dbc"),
+                faults=[{"kind": "ecu_crash", "vehicle": 2, "start": 1.0},
+                        {"kind": "ecu_hang", "vehicle": 3, "start": 1.0, "duration": 1.0}])
+    sc = tmp_path / "rt.yaml"
+    sc.write_text(yaml.safe_dump(data))
+    p = subprocess.run([sys.executable, "-m", "ecusim.cli", "up", str(sc), "--out", str(tmp_path / "up"), "--port", "0",
+                        "--no-figures", "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    ev = [json.loads(line) for line in (tmp_path / "up" / "events.jsonl").read_text().splitlines()]
+    kinds = [(e["event"], e.get("node")) for e in ev if e["event"].startswith("process_") and e.get("node") != "plant"]
+    assert ("process_kill", "ecu2") in kinds and ("process_stop", "ecu3") in kinds and ("process_continue", "ecu3") in kinds
+    # the first command that is missing is that of step 10 (or the next, if the kill was late)
+    first = {e["vehicle"]: e["step"] for e in ev if e["event"] == "command_missing"}
+    assert 10 <= first[2] <= 11 and 10 <= first[3] <= 11
+    restored = [e for e in ev if e["event"] == "command_restored"]
+    # SIGCONT at step 19.5: the ECU catches up and may still answer the open step 19
+    assert [e["vehicle"] for e in restored] == [3] and 19 <= restored[0]["step"] <= 21
+    summary = json.loads((tmp_path / "up" / "summary.json").read_text())
+    assert summary["collisions"] == 0 and summary["run"]["status"] == 0

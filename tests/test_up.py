@@ -12,6 +12,7 @@ import can
 import cantools
 import pytest
 import yaml
+from conftest import processes_named
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "platoon.dbc"
@@ -38,18 +39,6 @@ def _cli(*args, timeout=120):
                           timeout=timeout, cwd=ROOT)
 
 
-def _processes_named(prefix):
-    found = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if (d / "comm").read_text().strip().startswith(prefix):
-                    found.append(int(d.name))
-            except OSError:
-                pass
-    return found
-
-
 def _pid_alive(pid):
     try:
         os.kill(pid, 0)
@@ -57,19 +46,6 @@ def _pid_alive(pid):
         return False
     state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] if Path(f"/proc/{pid}").exists() else "X"
     return state != "Z"
-
-
-@pytest.fixture
-def no_orphans():
-    before = set(_processes_named("ecu-sim-"))
-    yield
-    deadline = time.monotonic() + 5
-    while set(_processes_named("ecu-sim-")) - before and time.monotonic() < deadline:
-        time.sleep(0.05)
-    left = set(_processes_named("ecu-sim-")) - before
-    for pid in left:
-        os.kill(pid, signal.SIGKILL)
-    assert not left, f"processes left behind: {left}"
 
 
 def _up(scenario, out, *extra, timeout=120):
@@ -149,11 +125,11 @@ def test_killed_ecu_ends_the_run_with_a_clear_report(tmp_path, no_orphans):
                           text=True)
     try:
         deadline = time.monotonic() + 30
-        while not _processes_named("ecu-sim-plant") and time.monotonic() < deadline:
+        while not processes_named("ecu-sim-plant") and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert _processes_named("ecu-sim-plant"), "the run did not start"
+        assert processes_named("ecu-sim-plant"), "the run did not start"
         time.sleep(0.5)
-        victims = _processes_named("ecu-sim-ecu4")
+        victims = processes_named("ecu-sim-ecu4")
         assert len(victims) == 1
         os.kill(victims[0], signal.SIGKILL)
         stdout, stderr = up.communicate(timeout=30)
@@ -208,7 +184,7 @@ def test_ctrl_c_stops_every_process_and_keeps_what_ran(tmp_path, no_orphans):
                           text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 30
-        while not _processes_named("ecu-sim-plant") and time.monotonic() < deadline:
+        while not processes_named("ecu-sim-plant") and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(1.0)
         os.killpg(up.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
