@@ -42,6 +42,12 @@ class ChannelCore:
         self.k: int | None = None  # the step announced by SIM_Sync and not yet done
         self.ended = False
 
+    def bus_off(self) -> None:
+        """The connection was cut: the open step's BSMs are gone; the next SIM_Sync opens a new step."""
+        self.bsm = {}
+        self.leader_next = None
+        self.k = None
+
     def handle(self, frame: can.Message) -> list[can.Message]:
         fid = frame.arbitration_id
         if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:

@@ -67,6 +67,11 @@ class EcuCore:
         self.last_step: int | None = None
         self.ended = False
 
+    def bus_off(self) -> None:
+        """The connection was cut: what was received and not yet used is gone with it."""
+        self.rx.clear()
+        self.radar = self.ego = None
+
     def handle(self, frame: can.Message) -> list[can.Message]:
         """Take one received frame; return the frames to send (only on SIM_Sync)."""
         fid = frame.arbitration_id

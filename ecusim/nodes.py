@@ -129,6 +129,7 @@ def _serve(bus_cfg: BusConfig, core, report: Report, name: str, control: Control
                         plan.add(msg["fault"], msg["now"])
                     elif op == "bus_off":
                         bus.shutdown()
+                        core.bus_off()
                         report("bus_off", node=name)
                         while (m := control.wait()).get("op") != "bus_on":
                             if m.get("op") == "fault" and plan is not None:

@@ -166,6 +166,7 @@ class Twin:
         self.bsm_pos = [0.0] * (n + 1)  # last position each BSM reported validly (distance loss model)
         self.events: list[dict] = []
         self.crc_rejects = 0
+        self.rejected = [0] * (n + 1)  # per ECU: corrupted V2V frames delivered last step (it rejects them)
         self.k = 0
         self.wall = 0.0
 
@@ -193,6 +194,7 @@ class Twin:
         valid = [True] * (n + 1)  # ... and passes its E2E check
         u_cmd: list[float | None] = [None] * n
         u_prev = [0.0] * n if self.k == 0 else [float(a) for a in A[self.k - 1, 1:]]
+        rejected = self.rejected
         t0 = time.perf_counter()
         for k in range(self.k, k_end):
             faulty = bool(plan)
@@ -236,6 +238,9 @@ class Twin:
                 if state == "hung":
                     continue  # computed from its queued frames, but nothing it says is seen
                 M[k, i], AL[k, i], BE[k, i], F[k, i] = out.mode, out.alpha, out.beta, out.flags
+                if rejected[i]:  # its status reports the corrupted V2V frames it threw away
+                    self.events.append({"t": round(k * T, 6), "step": k, "event": "v2v_rejected", "vehicle": i,
+                                        "frames": rejected[i]})
                 cmd = f"ECU_AccelCmd_{i}"
                 if plan.dropped(cmd, k):
                     pass
@@ -253,6 +258,7 @@ class Twin:
                 bsm_acc[i] = q_bsm_acc(out.u)
             if faulty and plan.channel_off(k):
                 D[k] = False
+                rejected = [0] * (n + 1)
                 for r in rx:
                     r[1] = r[2] = None
             else:
@@ -262,6 +268,11 @@ class Twin:
                 D[k] = delivered
                 for (dst, hop), (src, _), ok in zip(link_rx, links, delivered.tolist()):
                     rx[dst][hop] = bsm_acc[src] if ok and valid[src] else None
+                if faulty:
+                    rejected = [0] * (n + 1)
+                    for (dst, hop), (src, _), ok in zip(link_rx, links, delivered.tolist()):
+                        if ok and not valid[src]:
+                            rejected[dst] += 1
             A[k, 0] = u0
             applied, ev = self.monitor.apply(k, u_cmd, plant.v[1:])
             if ev:
@@ -271,6 +282,7 @@ class Twin:
             plant.advance(applied)
             if progress is not None and (k % 100 == 0 or k == self.steps - 1):
                 progress(k + 1, self.steps)
+        self.rejected = rejected
         self.wall += time.perf_counter() - t0
         self.k = max(self.k, k_end)
 

@@ -158,6 +158,9 @@ class PlantStepper:
                 self.BE[k, i] = s["Beta"]
                 self.F[k, i] = s["RadarHold"] | s["EgoHold"] << 1 | s["Transfer"] << 2
                 self.status_seen += 1
+                if s["RejectedFrames"]:  # V2V frames the ECU rejected (E2E or freshness)
+                    self.events.append({"t": round(k * self.sc.dt, 6), "step": k, "event": "v2v_rejected",
+                                        "vehicle": i, "frames": int(s["RejectedFrames"])})
         elif fid in self.id_rx:
             self.D[k, self.id_rx[fid]] = True
         elif fid == self.id_done:

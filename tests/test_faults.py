@@ -216,6 +216,8 @@ def test_frame_corrupt_on_a_bsm_is_caught_by_the_receivers(ecu_sim):
         [f for f in out.frames() if f.name in ("SIM_Sync", "ECU_Status_3")]) if f.name == "ECU_Status_3"]
     assert [n for k, n in status3 if K0 + 1 <= k <= K0 + 5] == [1] * 5
     assert all(n == 0 for k, n in status3 if k <= K0 or k > K0 + 5)
+    rejected = sorted((e["step"], e["vehicle"], e["frames"]) for e in out.events("v2v_rejected"))
+    assert rejected == [(k, i, 1) for k in range(K0 + 1, K0 + 6) for i in (3, 4)]
 
 
 def test_frame_drop_of_a_command_takes_it_off_the_bus(ecu_sim):
@@ -364,6 +366,7 @@ def test_lockstep_with_faults_equals_the_twin(ecu_sim):
     for name in ("x", "v", "a", "mode_codes", "alpha", "beta"):
         np.testing.assert_array_equal(getattr(bus, name), getattr(twin, name), err_msg=name)
     sim_events = {"mode_switch", "fault_start", "fault_end", "command_missing", "fallback_decel", "command_restored",
+                  "crc_reject", "v2v_rejected",
                   "radar_hold_on", "radar_hold_off", "ego_hold_on", "ego_hold_off", "transfer_on", "transfer_off"}
     key = (lambda e: json.dumps(e, sort_keys=True))
     assert sorted(map(key, (e for e in bus.events() if e["event"] in sim_events))) == \
