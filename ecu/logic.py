@@ -102,13 +102,15 @@ class EcuLogic:
         else:
             self.ego_age += 1
             x = v = None
-            if self.ego_last is not None and self.ego_age <= self.timeout_steps:
+            if self.ego_last is not None:
+                # dead reckoning from its own commands; used for control within the timeout,
+                # and after it only to stop the FAULT braking at standstill
                 x0, v0 = self.ego_last
                 u = self.u_sent or 0.0
-                v = max(0.0, v0 + T * u)
-                x = x0 + T * v0 + 0.5 * T * T * u
-                self.ego_last = (x, v)
-                flags |= EGO_HOLD
+                self.ego_last = (x0 + T * v0 + 0.5 * T * T * u, max(0.0, v0 + T * u))
+                if self.ego_age <= self.timeout_steps:
+                    x, v = self.ego_last
+                    flags |= EGO_HOLD
         # what the vehicle actually did over the last step: the plant's word, else our own
         ref = applied if applied is not None else (self.u_sent if self.u_sent is not None else 0.0)
         if self.u_sent is None:
@@ -120,12 +122,16 @@ class EcuLogic:
         if gap is None or v is None:
             # FAULT: no usable range or speed; brake comfortably to standstill
             self.fault = True
+            if v is None and self.ego_last is not None:
+                x, v = self.ego_last  # the estimate: never brake below standstill
             target = -self.fs.decel
             if v is not None:
                 target = max(target, -v / T)
             u = self.q(ramp(ref, target, self.du))
             if v is not None and v + T * u < 0:
                 u = self.q(-v / T)
+                if v + T * u < 0:  # rounded past standstill: one resolution step back
+                    u = self.q(u + 0.001)
             alpha, beta, _ = self.ctrl.select(have_pred1, have_pred2)
             self.ctrl.applied(u)
             self.u_sent = u

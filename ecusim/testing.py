@@ -253,11 +253,11 @@ class Run:
         return self
 
     def inject(self, kind: str | dict, **fields) -> dict:
-        """A fault that starts now (at the paused step) unless it gives start/at_step."""
+        """A fault that starts now (at the paused step) unless it gives start/at_step; returns
+        its description (index, kind, target, k0, k1) as in summary.json."""
         f = fault(kind, **fields)
         if self.engine == "twin":
-            self._twin.inject(f)
-            return f
+            return self._twin.inject(f)
         return self._sup.inject(f)
 
     def finish(self, *, early: bool = False) -> Outcome:

@@ -177,9 +177,9 @@ class Twin:
     def done(self) -> bool:
         return self.k >= self.steps
 
-    def inject(self, fault) -> None:
-        """Add a fault; without a start it begins with the next step."""
-        self.plan.add(fault, now=self.k)
+    def inject(self, fault) -> dict:
+        """Add a fault; without a start it begins with the next step. Returns its description."""
+        return self.plan.add(fault, now=self.k).describe()
 
     def step_to(self, k_end: int, progress: Progress | None = None) -> None:
         """Run steps self.k .. k_end-1."""

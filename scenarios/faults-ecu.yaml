@@ -1,15 +1,21 @@
 # ECU faults on the NGSIM run (docs/faults.md): ECU 4 crashes at 60 s (its process is killed),
 # ECU 6 hangs for 2 s at 90 s (SIGSTOP/SIGCONT), ECU 2 is killed at 120 s and restarted 3 s later.
-# Expected: vehicle 5 switches to CACC3 and vehicle 6 to CACC2 one step after the crash; the plant
-# holds vehicle 4's last command for 0.3 s, then brakes it at 2 m/s^2 to standstill; vehicle 2's
-# new ECU ramps its command from the applied acceleration (no jump); nobody collides.
+# Expected: vehicle 5 switches to CACC3 and vehicle 6 to CACC2 one step after the crash (then
+# ACC whenever the distance loss model drops the longer links); the plant holds vehicle 4's last
+# command for 0.3 s, then brakes it at 2 m/s^2 to standstill, and 5..9 stop behind it (closest:
+# vehicle 5, about 1.5 m). So the hang of ECU 6 at 90 s happens at standstill. Vehicle 2's new
+# ECU ramps its command from the applied acceleration (transfer, 123.0 s to 125.7 s, no jump);
+# the 76 m/s^3 in summary.json failsafe.max_jerk_mps3 for vehicle 2 is a later mode switch with
+# a 16 m spacing error (the plant has no actuator limits). Nobody collides.
 name: faults-ecu
 seed: 1
 dt: 0.1
 duration: 150.0
 platoon: {followers: 9, vehicle_length: 5.0}
 leader: {profile: data/ngsim_i80_leader.csv}
-controller: {policy: dift, discretisation: exact, h_d: 1.0, L: 7.0}  # 2 m standstill gap (see docs/faults.md)
+# The paper's L = 5 m equals the 5 m vehicle length: a 0 m standstill gap, so any stop to
+# standstill ends in contact. L = 7 m leaves a 2 m gap at standstill (docs/faults.md).
+controller: {policy: dift, discretisation: exact, h_d: 1.0, L: 7.0}
 channel:
   loss: {model: distance, range_m: 40.0, m: 3, interference: 0.01, interference_range_m: 100.0}
 faults:

@@ -275,6 +275,19 @@ def test_node_bus_off_of_the_channel_leaves_every_follower_without_v2v(ecu_sim):
 # ---- sensors ---------------------------------------------------------------------------
 
 
+def test_lost_ego_frames_brake_the_vehicle_to_standstill_not_beyond(ecu_sim):
+    """PLANT_Ego_3 dropped for 8 s: 5 steps of dead reckoning, then FAULT braking at 2 m/s^2,
+    which stops at the speed the ECU estimates from its own commands."""
+    out = run(ecu_sim, {"kind": "frame_drop", "message": "PLANT_Ego_3", "at_step": K0, "steps": 80}, duration=20.0)
+    assert out.modes(3, 10.0, 10.4) == ["CACC1"] * 5 and set(out.modes(3, 10.5, 17.9)) == {"FAULT"}
+    assert [e["step"] for e in out.events("ego_hold_on", vehicle=3)] == [K0]
+    v3 = out.trajectory(3)["v"]
+    assert v3[K0] > 8.0 and v3[K0 + 75] == pytest.approx(0.0, abs=0.01)  # stopped
+    assert v3.min() >= -0.001  # and did not reverse
+    assert not out.collisions()
+
+
+
 def test_radar_dropout_within_the_timeout_is_dead_reckoned(ecu_sim):
     out = run(ecu_sim, {"kind": "radar_dropout", "vehicle": 3, "at_step": K0, "steps": 3})
     valid = [f.signals["Valid"] for f in out.frames("PLANT_Radar_3")]
