@@ -1,6 +1,6 @@
 """`ecu-sim up` figures: lockstep real-time factor beside the twin, and real-time jitter.
 
-    .venv/bin/python benchmarks/up_rtf.py [--runs 3] [--rt-seconds 30] [--skip-realtime]
+    .venv/bin/python benchmarks/up_rtf.py [--runs 3] [--rt-seconds 30] [--skip-realtime] [--scenario FILE]
 
 1. Lockstep, the 240 s NGSIM scenario (9 followers), `--runs` times: wall time of the stepping
    (the plant's loop) and of the whole `up` (hub and process start, run, shutdown, bus.log
@@ -48,8 +48,10 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--rt-seconds", type=float, default=30.0)
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "ngsim.yaml"),
+                    help="lockstep scenario (e.g. scenarios/faults-ecu.yaml: the cost of the faults' pauses)")
     args = ap.parse_args()
-    sc = load_scenario(ROOT / "scenarios" / "ngsim.yaml")
+    sc = load_scenario(args.scenario)
     sc = sc.model_copy(update={"bus": sc.bus.model_copy(update={"options": {"port": 0}})})
     codec = Codec.load(sc.dbc)
 

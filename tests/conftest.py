@@ -18,6 +18,12 @@ def hub():
     h.stop()
 
 
+def default_sigint() -> None:
+    """preexec_fn for a child a test will Ctrl-C: a shell's background job (``cmd &`` without job
+    control) starts with SIGINT ignored, Python keeps that, and the child would never see it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _ppid(pid: int) -> int:
     return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
 

@@ -19,6 +19,7 @@ import pytest
 
 from bus.codec import Codec
 from bus.recorder import Recorder
+from conftest import default_sigint
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "platoon.dbc"
@@ -42,7 +43,8 @@ class Proc:
     def __init__(self, argv, env=None, stdin=None):
         self.argv = argv
         self.p = subprocess.Popen(argv, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
-                                  stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                  stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                  preexec_fn=default_sigint)  # the tests stop them with SIGINT
         self.out: list[str] = []
         self.err: list[str] = []
         self.threads = [threading.Thread(target=self._pump, args=(s, b), daemon=True)

@@ -12,7 +12,7 @@ import can
 import cantools
 import pytest
 import yaml
-from conftest import processes_named
+from conftest import default_sigint, processes_named
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "platoon.dbc"
@@ -181,7 +181,7 @@ def test_ctrl_c_stops_every_process_and_keeps_what_ran(tmp_path, no_orphans):
     out = tmp_path / "up"
     up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(sc), "--out", str(out), "--port", "0",
                            "--no-figures", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True, start_new_session=True)
+                          text=True, start_new_session=True, preexec_fn=default_sigint)
     try:
         deadline = time.monotonic() + 30
         while not processes_named("ecu-sim-plant") and time.monotonic() < deadline:
