@@ -65,6 +65,7 @@ class EcuCore:
         self.sync_stamp = 0.0
         self.rejected = 0  # frames rejected (E2E or freshness) since the last step
         self.last_step: int | None = None
+        self.answer_from = 0  # steps before this are computed but not answered (after a hang)
         self.ended = False
 
     def bus_off(self) -> None:
@@ -131,6 +132,8 @@ class EcuCore:
         ]
         self.rejected = 0
         self.last_step = k
+        if k < self.answer_from:
+            return []  # a step it slept through: the plant has moved on
         plan = self.plan
         if plan:
             frames = [x for x in (plan.tx(bsm, k, frames[0]), plan.tx(cmd, k, frames[1])) if x is not None] + [frames[2]]

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bus import loss
-from ecusim.scenario import FaultConfig, Scenario, check_fault, parse_fault
+from ecusim.scenario import FaultConfig, Scenario, check_fault, check_overlaps, parse_fault
 
 #: SIM_Fault Kind values (the DBC's choices)
 KIND_CODES = {"link_down": 1, "v2v_blackout": 2, "burst_loss": 3, "v2v_delay": 4, "ecu_crash": 5, "ecu_hang": 6,
@@ -95,10 +95,11 @@ class FaultPlan:
             fault = parse_fault(data)
         try:
             check_fault(fault, self.followers, self.sc.timing.mode)
+            check_overlaps([a.fault for a in self.faults] + [fault], self.dt, first_new=len(self.faults))
         except ValueError as exc:
             from ecusim.scenario import ScenarioError
 
-            raise ScenarioError(str(exc)) from None
+            raise ScenarioError(f"fault: {exc}") from None
         return self._append(fault, now)
 
     def _append(self, fault: FaultConfig, now: int | None) -> Active:
@@ -125,14 +126,9 @@ class FaultPlan:
     # ---- edges (events, SIM_Fault frames, lockstep pauses) ---------------------------------
 
     def edges(self, k: int) -> list[tuple[Active, str]]:
-        """The faults that start ('start') or end ('end') at step k."""
-        out = []
-        for a in self.faults:
-            if a.k0 == k:
-                out.append((a, "start"))
-            if a.k1 == k:
-                out.append((a, "end"))
-        return out
+        """The faults that end ('end') or start ('start') at step k, ends first (a process that
+        one fault releases at k may be taken by the next)."""
+        return [(a, "end") for a in self.faults if a.k1 == k] + [(a, "start") for a in self.faults if a.k0 == k]
 
     def process_edges(self) -> set[int]:
         """Steps at which the supervisor must act on a process (the plant pauses before them)."""

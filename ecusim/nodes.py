@@ -95,69 +95,96 @@ def plan_for(sc: Scenario, injected=()):
 IDLE_S = 0.05  # how often an idle node looks at its control pipe
 
 
+class _Shell:
+    """A node's process shell: its bus connection, its core and its control pipe."""
+
+    def __init__(self, bus_cfg: BusConfig, core, report: Report, name: str, control: Control | None) -> None:
+        self.cfg, self.core, self.report, self.name, self.control = bus_cfg, core, report, name, control
+        self.plan = getattr(core, "plan", None)
+        self.sync_id = getattr(core, "id_sync", None)
+        self.bus = None
+        self.connect()
+
+    def connect(self) -> None:
+        self.bus = open_bus(self.cfg)
+        listen(self.bus, self.core.listen)
+        self.recv, self.send = self.bus.recv, sender(self.bus)
+
+    def _apply(self, msg: dict) -> bool:
+        """A fault or resume message; False for anything else."""
+        op = msg.get("op")
+        if op == "fault":
+            if self.plan is not None:
+                self.plan.add(msg["fault"], msg["now"])
+            return True
+        if op == "resume":  # continued after a hang: do not answer the steps it slept through
+            self.core.answer_from = int(msg["step"])
+            return True
+        return False
+
+    def check_control(self) -> bool:
+        """Take what the supervisor said (before any SIM_Sync, and when idle). False: end now."""
+        if self.control is None:
+            return True
+        for msg in self.control.poll():
+            if self._apply(msg) or msg.get("op") != "bus_off":
+                continue
+            self.bus.shutdown()
+            self.core.bus_off()
+            self.report("bus_off", node=self.name)
+            while (m := self.control.wait()).get("op") != "bus_on":
+                if m.get("op") == "end":
+                    self.report("exit", node=self.name, reason="ended while off the bus")
+                    return False
+                self._apply(m)
+            self.connect()
+            self.report("ready", node=self.name)
+        return True
+
+
 def _serve(bus_cfg: BusConfig, core, report: Report, name: str, control: Control | None = None,
            newest_only: bool = False) -> int:
     """recv -> handle -> send until the end of the run.
 
-    ``newest_only`` (the ECU): after a step's answer, frames that are already waiting are read
-    first and only the newest step is answered (an ECU that was stopped catches up without
-    answering the steps it slept through).  Delayed forwards (the channel under v2v_delay)
-    go out when due.
+    Control messages are taken before every SIM_Sync and when idle.  ``newest_only`` (the ECU):
+    after a step's answer, frames that are already waiting are read first and only the newest
+    step is answered (an ECU that was stopped catches up without answering the steps it slept
+    through).  Delayed forwards (the channel under v2v_delay) go out when due.
     """
-    bus = open_bus(bus_cfg)
+    sh = _Shell(bus_cfg, core, report, name, control)
     try:
-        listen(bus, core.listen)
-        recv, send, handle = bus.recv, sender(bus), core.handle
-        sync_id = getattr(core, "id_sync", None)
-        plan = getattr(core, "plan", None)
+        handle, sync_id = core.handle, sh.sync_id
         delayed: list = []  # (due, seq, frames) of the channel under v2v_delay
         seq = 0
         report("ready", node=name)
         while not core.ended:
-            timeout = 1.0
-            if control is not None:
-                timeout = IDLE_S
+            timeout = 1.0 if control is None else IDLE_S
             if delayed:
                 timeout = max(0.0, min(timeout, delayed[0][0] - time.monotonic()))
-            frame = recv(timeout)
+            frame = sh.recv(timeout)
             while delayed and delayed[0][0] <= time.monotonic():
-                send(heapq.heappop(delayed)[2])
-            if control is not None and (frame is None or frame.arbitration_id == sync_id):
-                for msg in control.poll():
-                    op = msg.get("op")
-                    if op == "fault" and plan is not None:
-                        plan.add(msg["fault"], msg["now"])
-                    elif op == "bus_off":
-                        bus.shutdown()
-                        core.bus_off()
-                        report("bus_off", node=name)
-                        while (m := control.wait()).get("op") != "bus_on":
-                            if m.get("op") == "fault" and plan is not None:
-                                plan.add(m["fault"], m["now"])
-                            elif m.get("op") == "end":
-                                report("exit", node=name, reason="supervisor gone")
-                                return EXIT_OK
-                        bus = open_bus(bus_cfg)
-                        listen(bus, core.listen)
-                        recv, send = bus.recv, sender(bus)
-                        frame = None
-                        report("ready", node=name)
+                sh.send(heapq.heappop(delayed)[2])
+            if frame is None or frame.arbitration_id == sync_id:
+                if not sh.check_control():
+                    return EXIT_OK
             if frame is None:
                 continue
             out = handle(frame)
-            if not out:
-                continue
-            if newest_only:
-                while (nxt := recv(0)) is not None:
+            if newest_only and out:
+                while (nxt := sh.recv(0)) is not None:
+                    if nxt.arbitration_id == sync_id and not sh.check_control():
+                        return EXIT_OK
                     more = handle(nxt)
                     if more:
                         out = more
+            if not out:
+                continue
             delay = getattr(core, "delay_s", 0.0)
             if delay > 0 and len(out) > 1:  # hold the forwards back, report CHAN_Done now
                 seq += 1
                 heapq.heappush(delayed, (time.monotonic() + delay, seq, out[:-1]))
                 out = out[-1:]
-            send(out)
+            sh.send(out)
         report("exit", node=name, reason="end of run")
         return EXIT_OK
     except BusLost as exc:
@@ -165,7 +192,7 @@ def _serve(bus_cfg: BusConfig, core, report: Report, name: str, control: Control
         report("exit", node=name, reason=f"bus lost: {exc}")
         return EXIT_BUS_LOST
     finally:
-        bus.shutdown()
+        sh.bus.shutdown()
 
 
 def run_ecu(sc: Scenario, vehicle: int, bus_cfg: BusConfig, codec: Codec, report: Report = print_report,

@@ -228,11 +228,13 @@ class EcuRestart(_Fault):
 
 
 class FrameCorrupt(_Fault):
-    """The sender flips ``bits`` bits of every frame of ``message`` (an E2E-protected one)."""
+    """The sender flips ``bits`` bits of every frame of ``message`` (an E2E-protected one).
+    At most 3: the profile 2 CRC-8 (0x2F) detects every error of up to 3 bits in a classic
+    frame; with more, some corrupted frames would pass as valid."""
 
     kind: Literal["frame_corrupt"]
     message: str
-    bits: Annotated[int, Field(ge=1, le=64)] = 1
+    bits: Annotated[int, Field(ge=1, le=3)] = 1
 
 
 class FrameDrop(_Fault):
@@ -356,6 +358,11 @@ class Scenario(_Strict):
                 raise ValueError(f"{where}: no V2V link {o.src} -> {o.dst} (links go to the next two followers)")
         for i, f in enumerate(self.faults):
             check_fault(f, n, self.timing.mode, f"faults.{i}")
+            for key in ("start", "duration"):
+                value = getattr(f, key)
+                if value is not None and abs(round(value / self.dt) * self.dt - value) > 1e-9:
+                    raise ValueError(f"faults.{i}.{key}: {value} s is not a whole number of steps (dt = {self.dt} s)")
+        check_overlaps(self.faults, self.dt)
         lead = self.leader.lead_in
         if lead is not None and abs(round(lead.duration / self.dt) * self.dt - lead.duration) > 1e-9:
             raise ValueError(f"leader.lead_in.duration: {lead.duration} s is not a whole number of steps "
@@ -397,7 +404,7 @@ def check_fault(f, followers: int, timing: str, where: str = "fault") -> None:
     if f.kind == "v2v_delay" and timing != "realtime":
         raise ValueError(f"{where}: v2v_delay needs timing.mode realtime (lockstep has no wall clock to delay on)")
     if f.kind in ("frame_corrupt", "frame_drop"):
-        m = re.fullmatch(r"([A-Za-z0-9]+_[A-Za-z0-9]+)_(\d+)", f.message)
+        m = re.fullmatch(r"([A-Za-z0-9]+_[A-Za-z0-9]+)_(0|[1-9]\d*)", f.message)
         if m is None or m.group(1) not in FRAME_FAULT_MESSAGES:
             raise ValueError(f"{where}.message: {f.message!r} is not one of "
                              f"{', '.join(p + '_<i>' for p in FRAME_FAULT_MESSAGES)}")
@@ -409,9 +416,40 @@ def check_fault(f, followers: int, timing: str, where: str = "fault") -> None:
             raise ValueError(f"{where}.message: {f.message} has no E2E CRC, so corruption would go undetected; "
                              "corrupt ECU_AccelCmd_<i> or V2V_BSM_<j>")
     if f.kind == "node_bus_off":
-        m = re.fullmatch(r"ecu(\d+)", f.node)
+        m = re.fullmatch(r"ecu([1-9]\d*)", f.node)
         if f.node != "channel" and (m is None or not 1 <= int(m.group(1)) <= n):
             raise ValueError(f"{where}.node: {f.node!r} is not channel or ecu1..ecu{n}")
+
+
+def _process_target(f) -> str | None:
+    """The process a process fault acts on ('ecu3', 'channel', 'babbler'), else None."""
+    if f.kind in ("ecu_crash", "ecu_hang", "ecu_restart"):
+        return f"ecu{f.vehicle}"
+    if f.kind == "node_bus_off":
+        return f.node
+    if f.kind == "babbling_node":
+        return "babbler"
+    return None
+
+
+def check_overlaps(faults, dt: float, first_new: int | None = None) -> None:
+    """Process faults on one process must not overlap (and nothing follows a crash): the
+    supervisor acts on each edge, so two at once would leave the process in neither state.
+    ``first_new``: only the faults from that index on are new (injected ones)."""
+    spans: dict[str, list[tuple[int, float, int]]] = {}
+    for i, f in enumerate(faults):
+        target = _process_target(f)
+        if target is None:
+            continue
+        k0, k1 = f.window(dt)
+        spans.setdefault(target, []).append((k0, float("inf") if k1 is None else k1, i))
+    for target, ws in spans.items():
+        ws.sort()
+        for (a0, a1, i), (b0, b1, j) in zip(ws, ws[1:]):
+            if b0 < a1 and (first_new is None or max(i, j) >= first_new):
+                later = max(i, j)
+                raise ValueError(f"faults.{later}: overlaps faults.{min(i, j)} on {target} (steps {a0}.."
+                                 f"{'end' if a1 == float('inf') else int(a1)}); one process fault at a time")
 
 
 def _format_error(exc: ValidationError) -> str:

@@ -92,6 +92,7 @@ class Node:
     cpu_s: float | None = None
     expected_exit: bool = False  # killed or stopped on purpose (a fault), not a crash
     bus_off: bool = False
+    stopped: bool = False  # SIGSTOPped by an ecu_hang
 
     def tell(self, msg: dict) -> None:
         try:
@@ -336,6 +337,12 @@ class Supervisor:
                 self._pump(0.02 if self.clock is not None else 0.1)
             if plant.exitcode != 0:
                 raise RunFailed(self._exit_text(plant))
+            for n in self.nodes.values():  # a fault that outlasts the run: let the node see the end
+                if n.exitcode is None and n.stopped:
+                    n.stopped = False
+                    self._signal(n, signal.SIGCONT)
+                elif n.exitcode is None and n.bus_off:
+                    n.tell({"op": "end"})
             # every other node ends by itself on the end-of-run SIM_Sync
             others = [n for n in self.nodes.values() if n.name not in ("hub", "babbler") and n.exitcode is None]
             end = time.monotonic() + 5.0
@@ -424,8 +431,10 @@ class Supervisor:
                 self.events.append({**ev, "event": "process_restart", "node": name, "pid": node.proc.pid})
             elif a.kind == "ecu_hang":
                 node = self.nodes[f"ecu{f.vehicle}"]
-                sig = signal.SIGSTOP if phase == "start" else signal.SIGCONT
-                self._signal(node, sig)
+                if phase == "end":
+                    node.tell({"op": "resume", "step": k})  # read first thing after SIGCONT
+                node.stopped = phase == "start"
+                self._signal(node, signal.SIGSTOP if phase == "start" else signal.SIGCONT)
                 self.events.append({**ev, "event": "process_stop" if phase == "start" else "process_continue",
                                     "node": node.name, "pid": node.proc.pid})
             elif a.kind == "node_bus_off":

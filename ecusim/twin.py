@@ -271,7 +271,7 @@ class Twin:
                 if faulty:
                     rejected = [0] * (n + 1)
                     for (dst, hop), (src, _), ok in zip(link_rx, links, delivered.tolist()):
-                        if ok and not valid[src]:
+                        if ok and not valid[src] and plan.ecu_state(dst, k) != "off":  # (off: not received)
                             rejected[dst] += 1
             A[k, 0] = u0
             applied, ev = self.monitor.apply(k, u_cmd, plant.v[1:])

@@ -152,7 +152,7 @@ class PlantStepper:
         elif fid in self.id_status:
             s = self.codec.decode(frame).signals
             i = self.id_status[fid]
-            if s["Step"] == k & 0xFFFF and self.M[k, i] == LEADER_MODE:
+            if s["Step"] == k & 0xFFFF and self.M[k, i] == LEADER_MODE and not (self.plan and self.plan.ecu_silent(i, k)):
                 self.M[k, i] = s["Mode"]
                 self.AL[k, i] = s["Alpha"]
                 self.BE[k, i] = s["Beta"]

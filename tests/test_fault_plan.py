@@ -93,12 +93,27 @@ def test_hang_and_bus_off():
     assert not p.channel_off(6)  # an ECU's bus-off is not the channel's
 
 
-def test_crash_wins_over_hang():
-    # a killed process is off, whether or not it was also meant to be stopped
-    p = plan([{"kind": "ecu_hang", "vehicle": 2, "at_step": 0, "steps": 50},
-              {"kind": "ecu_crash", "vehicle": 2, "at_step": 10}])
-    assert p.ecu_state(2, 5) == "hung"
-    assert p.ecu_state(2, 20) == "off"
+def test_process_faults_on_one_process_must_not_overlap():
+    # the supervisor acts on each edge: a crash inside a hang, a restart after a crash, two
+    # babblers at once would leave the process in neither state, so they are refused
+    for faults in ([{"kind": "ecu_hang", "vehicle": 2, "at_step": 0, "steps": 50},
+                    {"kind": "ecu_crash", "vehicle": 2, "at_step": 10}],
+                   [{"kind": "ecu_crash", "vehicle": 2, "at_step": 10},
+                    {"kind": "ecu_restart", "vehicle": 2, "at_step": 40, "steps": 5}],
+                   [{"kind": "node_bus_off", "node": "ecu2", "at_step": 5, "steps": 10},
+                    {"kind": "ecu_hang", "vehicle": 2, "at_step": 14, "steps": 3}],
+                   [{"kind": "babbling_node", "at_step": 5, "steps": 10},
+                    {"kind": "babbling_node", "at_step": 9, "steps": 10, "frame_id": 1}]):
+        with pytest.raises(ScenarioError, match=r"faults.1: overlaps faults.0 on (ecu2|babbler)"):
+            plan(faults)
+    # one after the other, and on different processes, is fine
+    p = plan([{"kind": "ecu_hang", "vehicle": 2, "at_step": 0, "steps": 10},
+              {"kind": "ecu_restart", "vehicle": 2, "at_step": 10, "steps": 5},
+              {"kind": "ecu_crash", "vehicle": 3, "at_step": 3}])
+    assert [p.ecu_state(2, k) for k in (9, 10, 14, 15)] == ["hung", "off", "off", "up"]
+    # an injected fault is checked against the plan too
+    with pytest.raises(ScenarioError, match="overlaps"):
+        p.add({"kind": "ecu_hang", "vehicle": 3, "steps": 2}, now=20)
 
 
 # -------------------------------------------------------------------------------------- frames
@@ -119,7 +134,13 @@ def test_drop_and_untouched_frames():
     assert plan([]).tx("ECU_AccelCmd_3", 12, f) is f
 
 
-@pytest.mark.parametrize("bits", [1, 2, 3, 8])
+def test_corrupt_bits_are_limited_to_what_the_crc_detects():
+    # CRC-8 0x2F detects every error of up to 3 bits in a classic frame; 4 could pass as valid
+    with pytest.raises(ScenarioError, match="bits"):
+        plan([{"kind": "frame_corrupt", "message": "ECU_AccelCmd_3", "at_step": 0, "bits": 4}])
+
+
+@pytest.mark.parametrize("bits", [1, 2, 3])
 def test_corrupt_flips_exactly_bits(bits):
     p = plan([{"kind": "frame_corrupt", "message": "ECU_AccelCmd_3", "at_step": 0, "bits": bits}])
     assert p.corruption("ECU_AccelCmd_3", 0) is p.faults[0]

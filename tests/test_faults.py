@@ -22,10 +22,13 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from ecusim.scenario import ScenarioError
 
 ROOT = Path(__file__).resolve().parents[1]
 NGSIM = ROOT / "scenarios" / "ngsim.yaml"
@@ -162,7 +165,8 @@ def test_ecu_hang_stops_and_continues_the_process_and_the_command_resumes_withou
     assert "T" in state[0].split()[1]  # really stopped (SIGSTOP)
     out = r.finish()
     assert set(out.modes(4, 10.0, 10.9)) == {"NONE"}
-    assert out.mode(4, at=11.0) != "NONE"  # the same process answers again at step 110
+    # the same process answers again at step 110; it read the V2V of step 109 with its backlog
+    assert out.mode(4, at=11.0) == "CACC1"
     assert out.modes(5, 10.1, 11.0) == ["CACC3"] * 10
     a4 = out.trajectory(4)["a"]
     np.testing.assert_allclose(a4[K0:K0 + 10], plant_fallback(a4, K0, K0 + 10), atol=1e-12)
@@ -171,6 +175,37 @@ def test_ecu_hang_stops_and_continues_the_process_and_the_command_resumes_withou
     assert [e["event"] for e in life] == ["process_start", "process_stop", "process_continue", "process_exit"]
     assert life[-1]["exitcode"] == 0 and {e["pid"] for e in life} == {pid}  # one process, ended normally
     assert out.events("transfer_on", vehicle=4)[0]["step"] == K0 + 10
+
+
+def test_a_resumed_ecu_answers_nothing_it_slept_through_and_sees_faults_injected_at_resume(ecu_sim):
+    """ECU 3 stopped for 15 s (150 steps of frames queue up), its commands corrupted over the last
+    5 steps of the hang, and a frame_drop of its command injected at the step it resumes: its
+    late answers never reach the plant (no crc_reject, no stale command), the injected fault acts
+    at once, and the run equals the twin."""
+    faults = [{"kind": "ecu_hang", "vehicle": 3, "at_step": 20, "steps": 150},
+              {"kind": "frame_corrupt", "message": "ECU_AccelCmd_3", "at_step": 165, "steps": 5}]
+    outs = []
+    for engine in ("lockstep", "twin"):
+        r = ecu_sim(NGSIM, engine=engine, faults=faults, **{**BASE, "duration": 20.0})
+        r.step_to(step=170)
+        time.sleep(0.3 if engine == "lockstep" else 0.0)  # time for a resumed ECU to answer, if it would
+        r.inject("frame_drop", message="ECU_AccelCmd_3", steps=3)
+        outs.append(r.finish())
+    bus, twin = outs
+    assert not bus.events("crc_reject") and bus.summary["stale_commands"] == 0
+    assert [e["step"] for e in bus.events("command_restored", vehicle=3)] == [173]
+    np.testing.assert_array_equal(bus.a, twin.a)
+    np.testing.assert_array_equal(bus.mode_codes, twin.mode_codes)
+
+
+def test_overlapping_process_faults_are_refused_in_one_line(ecu_sim):
+    r = ecu_sim(NGSIM, faults=[{"kind": "ecu_hang", "vehicle": 2, "at_step": 50, "steps": 30}], **BASE)
+    r.step_to(6.0)
+    with pytest.raises(ScenarioError) as exc:
+        r.inject("ecu_crash", vehicle=2)
+    assert str(exc.value) == "fault: faults.1: overlaps faults.0 on ecu2 (steps 50..80); one process fault at a time"
+    out = r.finish()  # the run goes on without it
+    assert [e["kind"] for e in out.events("fault_start")] == ["ecu_hang"]
 
 
 def test_ecu_restart_rejoins_from_the_bus_in_acc_and_ramps_from_the_applied_command(ecu_sim):
