@@ -83,6 +83,16 @@ class EcuLogic:
         """One step. radar: (range, range rate, valid) received this step, or None;
         ego: (position, speed, applied acceleration of step k-1), or None; a_pred1/2 as for the
         controller."""
+        if (radar is not None and ego is not None and radar[2] and not self.transfer and not self.fault
+                and self.u_sent is not None and abs(ego[2] - self.u_sent) <= _SAME):
+            # the fault-free case: fresh sensors, the last command applied
+            self.radar_last, self.radar_age = (radar[0], radar[1]), 0
+            self.ego_last, self.ego_age = (ego[0], ego[1]), 0
+            out = self.ctrl.step(radar[0], radar[1], ego[1], a_pred1, a_pred2)
+            u = self.q(out.u)
+            self.ctrl.applied(u)
+            self.u_sent = u
+            return EcuOutput(u, int(out.mode), out.alpha, out.beta, out.e, 0, ego[0])
         T, flags = self.T, 0
         # ---- sensors: fresh, dead-reckoned, or lost
         if radar is not None and radar[2]:
