@@ -43,6 +43,15 @@ class ChannelCore:
         self.k: int | None = None  # the step announced by SIM_Sync and not yet done
         self.ended = False
 
+    @property
+    def open(self) -> bool:
+        """A step is announced and not yet decided."""
+        return self.k is not None
+
+    def close(self) -> list[can.Message]:
+        """Decide the open step with the BSMs that arrived (real time: its deadline has passed)."""
+        return self._decide() if self.k is not None else []
+
     def bus_off(self) -> None:
         """The connection was cut: the open step's BSMs are gone; the next SIM_Sync opens a new step."""
         self.bsm = {}

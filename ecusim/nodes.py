@@ -143,27 +143,46 @@ class _Shell:
 
 
 def _serve(bus_cfg: BusConfig, core, report: Report, name: str, control: Control | None = None,
-           newest_only: bool = False) -> int:
+           newest_only: bool = False, close_after_s: float | None = None) -> int:
     """recv -> handle -> send until the end of the run.
 
     Control messages are taken before every SIM_Sync and when idle.  ``newest_only`` (the ECU):
     after a step's answer, frames that are already waiting are read first and only the newest
     step is answered (an ECU that was stopped catches up without answering the steps it slept
-    through).  Delayed forwards (the channel under v2v_delay) go out when due.
+    through).  Delayed forwards (the channel under v2v_delay) go out when due.  ``close_after_s``
+    (the channel in real time): a step still open that long after its SIM_Sync is decided with
+    the BSMs that came, so one late ECU costs only its own links.
     """
     sh = _Shell(bus_cfg, core, report, name, control)
     try:
         handle, sync_id = core.handle, sh.sync_id
         delayed: list = []  # (due, seq, frames) of the channel under v2v_delay
         seq = 0
+        close_at = None  # when the open step's deadline passes (close_after_s)
+
+        def emit(out) -> None:
+            nonlocal seq
+            delay = getattr(core, "delay_s", 0.0)
+            if delay > 0 and len(out) > 1:  # hold the forwards back, report CHAN_Done now
+                seq += 1
+                heapq.heappush(delayed, (time.monotonic() + delay, seq, out[:-1]))
+                out = out[-1:]
+            sh.send(out)
+
         report("ready", node=name)
         while not core.ended:
             timeout = 1.0 if control is None else IDLE_S
             if delayed:
                 timeout = max(0.0, min(timeout, delayed[0][0] - time.monotonic()))
+            if close_at is not None:
+                timeout = max(0.0, min(timeout, close_at - time.monotonic()))
             frame = sh.recv(timeout)
             while delayed and delayed[0][0] <= time.monotonic():
                 sh.send(heapq.heappop(delayed)[2])
+            if close_at is not None and time.monotonic() >= close_at:
+                close_at = None
+                if core.open:
+                    emit(core.close())
             if frame is None or frame.arbitration_id == sync_id:
                 if not sh.check_control():
                     return EXIT_OK
@@ -177,14 +196,11 @@ def _serve(bus_cfg: BusConfig, core, report: Report, name: str, control: Control
                     more = handle(nxt)
                     if more:
                         out = more
+            if close_after_s is not None and frame.arbitration_id == sync_id and core.open:
+                close_at = time.monotonic() + close_after_s
             if not out:
                 continue
-            delay = getattr(core, "delay_s", 0.0)
-            if delay > 0 and len(out) > 1:  # hold the forwards back, report CHAN_Done now
-                seq += 1
-                heapq.heappush(delayed, (time.monotonic() + delay, seq, out[:-1]))
-                out = out[-1:]
-            sh.send(out)
+            emit(out)
         report("exit", node=name, reason="end of run")
         return EXIT_OK
     except BusLost as exc:
@@ -211,7 +227,9 @@ def run_channel(sc: Scenario, bus_cfg: BusConfig, codec: Codec, report: Report =
     from ecusim import build
 
     core = ChannelCore(codec, build.channel(sc), sc.platoon.followers, plan_for(sc, injected))
-    return _serve(bus_cfg, core, report, "channel", control)
+    # real time: decide a step half a period after its SIM_Sync at the latest
+    close_after = 0.5 * sc.dt / sc.timing.speedup if sc.timing.mode == "realtime" else None
+    return _serve(bus_cfg, core, report, "channel", control, close_after_s=close_after)
 
 
 def run_babbler(bus_cfg: BusConfig, frame_id: int, rate_hz: float, report: Report = print_report) -> int:
