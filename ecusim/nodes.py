@@ -63,12 +63,16 @@ class Control:
     """The supervisor's end of a node's pipe, seen from the node: messages are dicts with an ``op``."""
 
     def __init__(self, conn) -> None:
+        import select
+
         self.conn = conn
+        self._poller = select.poll()  # checked before every SIM_Sync: ~1 us, Connection.poll ~8 us
+        self._poller.register(conn.fileno(), select.POLLIN)
 
     def poll(self) -> list[dict]:
         out = []
         try:
-            while self.conn.poll():
+            while self._poller.poll(0):
                 out.append(self.conn.recv())
         except (EOFError, OSError):
             pass
