@@ -80,6 +80,7 @@ class FaultPlan:
         self.followers = sc.platoon.followers
         self.links = loss.platoon_links(self.followers)
         self.faults: list[Active] = []
+        self._on_cache: dict[int, list[Active]] = {}  # step -> active faults, for the last few steps
         self._bursts: dict[int, tuple[loss.GilbertElliott, np.random.Generator, np.ndarray]] = {}
         for f in sc.faults if faults is None else faults:
             self._append(f, None)
@@ -110,6 +111,7 @@ class FaultPlan:
             raise ScenarioError(f"fault {fault.kind}: starts at step {k0}, before the current step {now}")
         a = Active(len(self.faults), fault, k0, k1)
         self.faults.append(a)
+        self._on_cache.clear()
         if fault.kind == "burst_loss":
             ge = loss.GilbertElliott(fault.p_good_to_bad, fault.p_bad_to_good, fault.loss_good, fault.loss_bad)
             mask = np.array([(fault.src is None or s == fault.src) and (fault.dst is None or d == fault.dst)
@@ -119,6 +121,16 @@ class FaultPlan:
 
     def __bool__(self) -> bool:
         return bool(self.faults)
+
+    def on(self, k: int) -> list[Active]:
+        """The faults acting at step k (cached for the last few steps: every node asks many
+        questions about one step)."""
+        on = self._on_cache.get(k)
+        if on is None:
+            if len(self._on_cache) > 4:
+                self._on_cache.clear()
+            on = self._on_cache[k] = [a for a in self.faults if a.on(k)]
+        return on
 
     def of(self, *kinds: str) -> list[Active]:
         return [a for a in self.faults if a.kind in kinds]
@@ -146,10 +158,8 @@ class FaultPlan:
         (stopped: its frames queue up and are read when it continues; it sends nothing)."""
         state = "up"
         name = f"ecu{i}"
-        for a in self.faults:
+        for a in self.on(k):
             f = a.fault
-            if not a.on(k):
-                continue
             if f.kind in ("ecu_crash", "ecu_restart") and f.vehicle == i:
                 return "off"
             if f.kind == "node_bus_off" and f.node == name:
@@ -166,16 +176,16 @@ class FaultPlan:
         return any(a.kind == "ecu_restart" and a.fault.vehicle == i and a.k1 == k for a in self.faults)
 
     def channel_off(self, k: int) -> bool:
-        return any(a.kind == "node_bus_off" and a.fault.node == "channel" and a.on(k) for a in self.faults)
+        return any(a.kind == "node_bus_off" and a.fault.node == "channel" for a in self.on(k))
 
     # ---- frames --------------------------------------------------------------------------
 
     def dropped(self, message: str, k: int) -> bool:
-        return any(a.kind == "frame_drop" and a.fault.message == message and a.on(k) for a in self.faults)
+        return any(a.kind == "frame_drop" and a.fault.message == message for a in self.on(k))
 
     def corruption(self, message: str, k: int) -> Active | None:
-        for a in self.faults:
-            if a.kind == "frame_corrupt" and a.fault.message == message and a.on(k):
+        for a in self.on(k):
+            if a.kind == "frame_corrupt" and a.fault.message == message:
                 return a
         return None
 
@@ -215,9 +225,7 @@ class FaultPlan:
         """Links the faults take down at step k (True = lost), or None; advances the burst episodes,
         so call it once per step the channel decides."""
         mask = None
-        for a in self.faults:
-            if not a.on(k):
-                continue
+        for a in self.on(k):
             f = a.fault
             m = None
             if f.kind == "link_down":
@@ -232,16 +240,16 @@ class FaultPlan:
         return mask
 
     def v2v_delay(self, k: int) -> float:
-        return max((a.fault.delay for a in self.faults if a.kind == "v2v_delay" and a.on(k)), default=0.0)
+        return max((a.fault.delay for a in self.on(k) if a.kind == "v2v_delay"), default=0.0)
 
     # ---- plant sensors -------------------------------------------------------------------
 
     def radar(self, i: int, k: int, gap: float, rate: float) -> tuple[float, float, int]:
         """Follower i's radar at step k after the sensor faults: (range, range rate, valid)."""
         valid = 1
-        for a in self.faults:
+        for a in self.on(k):
             f = a.fault
-            if getattr(f, "vehicle", None) != i or not a.on(k):
+            if getattr(f, "vehicle", None) != i:
                 continue
             if f.kind == "radar_dropout":
                 return 0.0, 0.0, 0

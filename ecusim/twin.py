@@ -197,11 +197,13 @@ class Twin:
         rejected = self.rejected
         t0 = time.perf_counter()
         for k in range(self.k, k_end):
-            faulty = bool(plan)
+            # a step with no fault acting on it or on the step before runs the fault-free path
+            faulty = bool(plan) and bool(plan.on(k) or (k > 0 and plan.on(k - 1)))
             X[k] = plant.x
             V[k] = plant.v
             u0 = plant.leader_command()
             bsm_acc[0] = q_bsm_acc(u0)
+            sent[0] = valid[0] = True
             if faulty:
                 self.events.extend(fault_events(plan, k))
                 sent[0] = not plan.dropped("V2V_BSM_0", k)
@@ -218,6 +220,7 @@ class Twin:
                     u_cmd[i - 1] = out.u
                     bsm_pos[i] = q_bsm_pos(out.position)
                     bsm_acc[i] = q_bsm_acc(out.u)
+                    sent[i] = valid[i] = True
                     M[k, i], AL[k, i], BE[k, i], F[k, i] = out.mode, out.alpha, out.beta, out.flags
                     continue
                 ego_acc = q_ego_acc(A[k - 1, i]) if k else 0.0
