@@ -54,10 +54,12 @@ def _fault_line(s: dict) -> str:
     fs = s.get("failsafe")
     if not s.get("faults") and not fs:
         return ""
-    vehicles = [v for v in (fs or {}).get("vehicles", []) if v["command_missing"] or v["fault_steps"]]
+    per = (fs or {}).get("vehicles", [])
     parts = [f"{len(s.get('faults', []))} faults"] if s.get("faults") else []
-    if vehicles:
-        parts.append("command fallback for vehicle " + ", ".join(str(v["vehicle"]) for v in vehicles))
+    for key, what in (("command_missing", "plant fallback"), ("fault_steps", "ECU in FAULT")):
+        ids = [str(v["vehicle"]) for v in per if v[key]]
+        if ids:
+            parts.append(f"{what}: vehicle {', '.join(ids)}")
     if fs and fs.get("crc_rejected_commands"):
         parts.append(f"{fs['crc_rejected_commands']} commands failed E2E")
     return "\n" + "; ".join(parts) + " (events.jsonl)" if parts else ""
