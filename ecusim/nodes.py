@@ -222,7 +222,9 @@ def run_ecu(sc: Scenario, vehicle: int, bus_cfg: BusConfig, codec: Codec, report
 
     max_age = 1.5 * sc.dt / sc.timing.speedup if sc.timing.mode == "realtime" else None
     core = EcuCore(codec, sc.controller_params(), vehicle, max_age, ecu_failsafe(sc), plan_for(sc, injected))
-    return _serve(bus_cfg, core, report, f"ecu{vehicle}", control, newest_only=True)
+    # real time: an ECU that fell behind answers only the newest step (in lockstep nothing queues
+    # up but after a hang, and the resume message keeps it from answering those steps)
+    return _serve(bus_cfg, core, report, f"ecu{vehicle}", control, newest_only=max_age is not None)
 
 
 def run_channel(sc: Scenario, bus_cfg: BusConfig, codec: Codec, report: Report = print_report,
