@@ -150,10 +150,9 @@ def _serve(bus_cfg: BusConfig, core, report: Report, name: str, control: Control
            newest_only: bool = False, close_after_s: float | None = None) -> int:
     """recv -> handle -> send until the end of the run.
 
-    Control messages are taken before every SIM_Sync and when idle.  ``newest_only`` (the ECU):
-    after a step's answer, frames that are already waiting are read first and only the newest
-    step is answered (an ECU that was stopped catches up without answering the steps it slept
-    through).  Delayed forwards (the channel under v2v_delay) go out when due.  ``close_after_s``
+    Control messages are taken before every SIM_Sync and when idle.  ``newest_only`` (the ECU
+    in real time): after a step's answer, frames that are already waiting are read first and
+    only the newest step is answered (an ECU that fell behind skips the steps it is late for).  Delayed forwards (the channel under v2v_delay) go out when due.  ``close_after_s``
     (the channel in real time): a step still open that long after its SIM_Sync is decided with
     the BSMs that came, so one late ECU costs only its own links.
     """
