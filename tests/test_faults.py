@@ -363,23 +363,28 @@ def test_radar_noise_perturbs_the_measured_range_by_sigma(ecu_sim):
 # ---- real time -------------------------------------------------------------------------
 
 
-def test_v2v_delay_beyond_the_freshness_window_drops_followers_to_acc(tmp_path):
-    """Real time (speedup 1): BSMs forwarded 0.35 s late carry the counter of step k-4 or older
-    when SIM_Sync(k) comes, so every follower is in ACC; 0.04 s late they still make it."""
+def realtime_up(tmp_path, duration, faults):
+    """`ecu-sim up` of a real-time (speedup 1) run of 3 followers with ``faults``; its run folder."""
     import yaml
 
     data = yaml.safe_load(NGSIM.read_text())
-    data.update(duration=5.0, platoon={"followers": 3}, channel={"loss": {"model": "perfect"}},
-                timing={"mode": "realtime", "speedup": 1.0}, leader={"profile": str(ROOT / "scenarios/data/ngsim_i80_leader.csv")},
-                dbc=str(ROOT / "dbc/platoon.dbc"),
-                faults=[{"kind": "v2v_delay", "delay": 0.35, "start": 1.0, "duration": 1.5},
-                        {"kind": "v2v_delay", "delay": 0.04, "start": 3.0, "duration": 1.5}])
+    data.update(duration=duration, platoon={"followers": 3}, channel={"loss": {"model": "perfect"}},
+                controller={"L": 7.0}, timing={"mode": "realtime", "speedup": 1.0}, faults=faults,
+                leader={"profile": str(ROOT / "scenarios/data/ngsim_i80_leader.csv")}, dbc=str(ROOT / "dbc/platoon.dbc"))
     sc = tmp_path / "rt.yaml"
     sc.write_text(yaml.safe_dump(data))
     p = subprocess.run([sys.executable, "-m", "ecusim.cli", "up", str(sc), "--out", str(tmp_path / "up"), "--port", "0",
                         "--no-figures", "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
-    rows = (tmp_path / "up" / "trajectory.csv").read_text().splitlines()[1:]
+    return tmp_path / "up"
+
+
+def test_v2v_delay_beyond_the_freshness_window_drops_followers_to_acc(tmp_path):
+    """Real time (speedup 1): BSMs forwarded 0.35 s late carry the counter of step k-4 or older
+    when SIM_Sync(k) comes, so every follower is in ACC; 0.04 s late they still make it."""
+    folder = realtime_up(tmp_path, 5.0, [{"kind": "v2v_delay", "delay": 0.35, "start": 1.0, "duration": 1.5},
+                                         {"kind": "v2v_delay", "delay": 0.04, "start": 3.0, "duration": 1.5}])
+    rows = (folder / "trajectory.csv").read_text().splitlines()[1:]
     mode = {(round(float(r.split(",")[0]), 1), int(r.split(",")[1])): r.split(",")[6] for r in rows}
     for i in (1, 2, 3):
         # inside the 0.35 s window (after the last on-time frames are used up): ACC
@@ -387,7 +392,7 @@ def test_v2v_delay_beyond_the_freshness_window_drops_followers_to_acc(tmp_path):
         # before, after, and during the 0.04 s window: the healthy modes
         want = "CACC2" if i == 1 else "CACC1"
         assert {mode[(k / 10, i)] for k in list(range(3, 10)) + list(range(31, 45))} == {want}, i
-    ev = [json.loads(line) for line in (tmp_path / "up" / "events.jsonl").read_text().splitlines()]
+    ev = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
     assert [e["kind"] for e in ev if e["event"] == "fault_start"] == ["v2v_delay", "v2v_delay"]
 
 
@@ -423,27 +428,16 @@ def test_lockstep_with_faults_equals_the_twin(ecu_sim):
 
 def test_process_faults_act_on_the_wall_clock_in_real_time(tmp_path):
     """Real time: the supervisor acts half a period before the fault's step on the plant's clock."""
-    import yaml
-
-    data = yaml.safe_load(NGSIM.read_text())
-    data.update(duration=3.0, platoon={"followers": 3}, channel={"loss": {"model": "perfect"}},
-                controller={"L": 7.0}, timing={"mode": "realtime", "speedup": 1.0},
-                leader={"profile": str(ROOT / "scenarios/data/ngsim_i80_leader.csv")}, dbc=str(ROOT / "dbc/platoon.dbc"),
-                faults=[{"kind": "ecu_crash", "vehicle": 2, "start": 1.0},
-                        {"kind": "ecu_hang", "vehicle": 3, "start": 1.0, "duration": 1.0}])
-    sc = tmp_path / "rt.yaml"
-    sc.write_text(yaml.safe_dump(data))
-    p = subprocess.run([sys.executable, "-m", "ecusim.cli", "up", str(sc), "--out", str(tmp_path / "up"), "--port", "0",
-                        "--no-figures", "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert p.returncode == 0, p.stderr
-    ev = [json.loads(line) for line in (tmp_path / "up" / "events.jsonl").read_text().splitlines()]
+    folder = realtime_up(tmp_path, 3.0, [{"kind": "ecu_crash", "vehicle": 2, "start": 1.0},
+                                         {"kind": "ecu_hang", "vehicle": 3, "start": 1.0, "duration": 1.0}])
+    ev = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines()]
     kinds = [(e["event"], e.get("node")) for e in ev if e["event"].startswith("process_") and e.get("node") != "plant"]
     assert ("process_kill", "ecu2") in kinds and ("process_stop", "ecu3") in kinds and ("process_continue", "ecu3") in kinds
     # the first command that is missing is that of step 10 (or the next, if the kill was late)
     first = {e["vehicle"]: e["step"] for e in ev if e["event"] == "command_missing"}
     assert 10 <= first[2] <= 11 and 10 <= first[3] <= 11
     restored = [e for e in ev if e["event"] == "command_restored"]
-    # SIGCONT at step 19.5: the ECU catches up and may still answer the open step 19
-    assert [e["vehicle"] for e in restored] == [3] and 19 <= restored[0]["step"] <= 21
-    summary = json.loads((tmp_path / "up" / "summary.json").read_text())
+    # SIGCONT at step 19.5 with the resume step 20: it answers from step 20 on (21 if it is late)
+    assert [e["vehicle"] for e in restored] == [3] and 20 <= restored[0]["step"] <= 21
+    summary = json.loads((folder / "summary.json").read_text())
     assert summary["collisions"] == 0 and summary["run"]["status"] == 0
