@@ -39,7 +39,6 @@ class ChannelCore:
         self.bsm: dict[int, tuple[bytes, float]] = {}  # the open step's BSMs: sender -> (payload, position)
         self.leader_next: tuple[bytes, float] | None = None
         self.pos: list[float] = [0.0] * (followers + 1)
-        self.answer_from = 0  # (the shell's resume message; the channel is never stopped)
         self.k: int | None = None  # the step announced by SIM_Sync and not yet done
         self.ended = False
 

@@ -21,7 +21,7 @@ change the losses the run would have had without it.
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -259,17 +259,6 @@ class FaultPlan:
                 rate = rate + f.sigma_rate * float(z[1])
         return gap, rate, valid
 
-    def has_radar_faults(self) -> bool:
-        return bool(self.of("radar_dropout", "radar_noise"))
-
-
-def node_of_message(message: str) -> str:
-    """Which node sends ``message``: 'plant', 'channel' or 'ecuN'."""
-    m = re.fullmatch(r"(ECU_AccelCmd|ECU_Status|V2V_BSM)_(\d+)", message)
-    if m is None or (m.group(1) == "V2V_BSM" and m.group(2) == "0"):
-        return "plant"
-    return f"ecu{int(m.group(2))}"
-
 
 def describe(plan: FaultPlan) -> list[dict]:
     return [a.describe() for a in plan.faults]
@@ -295,4 +284,4 @@ def sim_fault_values(a: Active, phase: str, k: int) -> dict:
             "Target": 0xFFFF if target is None else target, "Step": k & 0xFFFF}
 
 
-__all__: Sequence[str] = ("FaultPlan", "Active", "KIND_CODES", "PROCESS_KINDS", "fault_events", "node_of_message")
+__all__ = ["FaultPlan", "Active", "KIND_CODES", "PROCESS_KINDS", "describe", "fault_events", "sim_fault_values"]

@@ -270,7 +270,6 @@ def test_radar_dropout():
     assert p.radar(2, 9, 30.0, 0.5) == (30.0, 0.5, 1)
     assert p.radar(2, 20, 30.0, 0.5) == (30.0, 0.5, 1)
     assert p.radar(1, 15, 30.0, 0.5) == (30.0, 0.5, 1)
-    assert p.has_radar_faults() and not plan([]).has_radar_faults()
 
 
 def _noise(p, vehicle, n, gap=50.0, rate=0.3):
