@@ -381,9 +381,13 @@ class Supervisor:
         return a.describe()
 
     def finish(self) -> tuple[int, str]:
-        """Stop every process, complete the run folder; returns (exit status, one-line reason)."""
+        """Stop every process, complete the run folder; returns (exit status, one-line reason).
+        Idempotent: a second call only returns the result."""
         if self.status is None:
             self.status, self.reason = 1, "ended before the run was complete"
+        if getattr(self, "_finished", False):
+            return self.status, self.reason
+        self._finished = True
         try:
             if self.display:
                 self.display.stop()
