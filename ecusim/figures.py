@@ -11,7 +11,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ecu.controller import Mode  # noqa: E402
-from ecusim.twin import RunResult  # noqa: E402
+from ecu.logic import FAULT  # noqa: E402
+from ecusim.twin import NO_STATUS, RunResult  # noqa: E402
 
 
 def write_figures(r: RunResult, folder: Path) -> list[Path]:
@@ -57,14 +58,19 @@ def write_figures(r: RunResult, folder: Path) -> list[Path]:
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(9, 0.35 * n + 1.2))
-    colors = matplotlib.colors.ListedColormap(["#1a9850", "#91cf60", "#fee08b", "#d73027"])
-    ax.imshow(r.mode[:, 1:].T, aspect="auto", interpolation="nearest", cmap=colors, vmin=0, vmax=3,
+    # CACC1..ACC, then the fail-safe FAULT and NONE (no status: crashed, hung, off the bus)
+    colors = matplotlib.colors.ListedColormap(["#1a9850", "#91cf60", "#fee08b", "#d73027", "#7b3294", "#bdbdbd"])
+    codes = r.mode[:, 1:].astype(np.int16)
+    shown = np.where(codes == FAULT, 4, np.where(codes == NO_STATUS, 5, codes))
+    ax.imshow(shown.T, aspect="auto", interpolation="nearest", cmap=colors, vmin=0, vmax=5,
               extent=(r.t[0], r.t[-1] + r.scenario.dt, n + 0.5, 0.5))
     ax.set_yticks(idx)
     ax.set_ylabel("follower i")
     ax.set_xlabel("t [s]")
-    handles = [matplotlib.patches.Patch(color=colors(m.value), label=m.name) for m in Mode]
-    ax.legend(handles=handles, ncol=4, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 1.25))
+    legend = [(m.value, m.name) for m in Mode] + [(shade, name) for shade, code, name in
+                                                  ((4, FAULT, "FAULT"), (5, NO_STATUS, "NONE")) if np.any(codes == code)]
+    handles = [matplotlib.patches.Patch(color=colors(shade), label=name) for shade, name in legend]
+    ax.legend(handles=handles, ncol=len(legend), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 1.25))
     fig.tight_layout()
     out.append(folder / "modes.png")
     fig.savefig(out[-1], dpi=110)
