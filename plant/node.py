@@ -61,7 +61,6 @@ class PlantStepper:
         self.late_cmds = 0  # real time: commands that arrived after their step closed
         self.misses = 0  # real time: (step, vehicle) commands missing at the deadline
         self.events: list[dict] = []
-        self.last_u = [0.0] * n
         self.realtime = sc.timing.mode == "realtime"
         K = self.steps
         self.X = np.empty((K, n + 1))
@@ -102,26 +101,20 @@ class PlantStepper:
         """Frames that open step k."""
         k, c, enc, plan = self.core.k, self.core, self.codec.encode, self.plan
         frames, self.monitor_frames = self.monitor_frames, []
-        if not plan:
-            for i in range(1, self.n + 1):
-                gap, rate = c.radar(i)
-                frames.append(enc(f"PLANT_Radar_{i}", {"Range": gap, "RangeRate": rate, "Valid": 1}))
-                frames.append(enc(f"PLANT_Ego_{i}", {"Position": c.x[i], "Speed": c.v[i],
-                                                     "Accel": self.A[k - 1, i] if k else 0.0}))
-            frames.append(enc("V2V_BSM_0", {"Position": c.x[0], "Accel": c.leader_command()}, counter=k))
-            frames.append(enc("SIM_Sync", {"Step": k}))
-            return frames
-        for a, phase in plan.edges(k):
-            frames.append(enc("SIM_Fault", sim_fault_values(a, phase, k)))
-        self.events.extend(fault_events(plan, k))
+        if plan:
+            frames += [enc("SIM_Fault", sim_fault_values(a, phase, k)) for a, phase in plan.edges(k)]
+            self.events.extend(fault_events(plan, k))
         out = []
         for i in range(1, self.n + 1):
-            gap, rate, valid = plan.radar(i, k, *c.radar(i))
+            gap, rate = c.radar(i)
+            valid = 1
+            if plan:
+                gap, rate, valid = plan.radar(i, k, gap, rate)
             out.append((f"PLANT_Radar_{i}", enc(f"PLANT_Radar_{i}", {"Range": gap, "RangeRate": rate, "Valid": valid})))
             out.append((f"PLANT_Ego_{i}", enc(f"PLANT_Ego_{i}", {"Position": c.x[i], "Speed": c.v[i],
                                                                  "Accel": self.A[k - 1, i] if k else 0.0})))
         out.append(("V2V_BSM_0", enc("V2V_BSM_0", {"Position": c.x[0], "Accel": c.leader_command()}, counter=k)))
-        frames += [f for f in (plan.tx(name, k, f) for name, f in out) if f is not None]
+        frames += [f for f in (plan.tx(name, k, f) for name, f in out) if f is not None] if plan else [f for _, f in out]
         frames.append(enc("SIM_Sync", {"Step": k}))
         return frames
 
@@ -215,7 +208,6 @@ class PlantStepper:
                     "Vehicle": j + 1, "State": mon.state[j], "MissingSteps": min(mon.missing[j], 255),
                     "RejectedCmds": min(self.crc_rejects[j], 255), "Applied": applied[j], "Step": k & 0xFFFF}))
                 self.crc_rejects[j] = 0
-        self.last_u = applied
         self.A[k, 0] = c.leader_command()
         self.A[k, 1:] = applied
         c.advance(applied)
