@@ -22,21 +22,11 @@ from crccheck.crc import Crc8Autosar
 from cantools.database.can import Database, Message
 from cantools.database.conversion import LinearConversion
 
-E2E_PROFILE = "P02"
+from bus.errors import CodecError, E2EError, UnknownMessage
+from bus.protocol import E2E_PROFILE
+
 COUNTER = "Counter"
 CRC = "CRC"
-
-
-class CodecError(ValueError):
-    """A frame or value the DBC cannot represent (wrong length, NaN, ...)."""
-
-
-class UnknownMessage(KeyError):
-    """A frame ID or message name that is not in the DBC."""
-
-
-class E2EError(CodecError):
-    """Misuse of end-to-end protection (e.g. no counter for a protected message)."""
 
 
 # AUTOSAR E2E profile 2 as cantools.autosar computes it for an integer data ID

@@ -5,13 +5,7 @@ objects and written with ``cantools.database.dump_file``; no DBC text is
 written by hand.  Vehicle 0 is the leader (replayed by the plant), followers
 are 1..N.  All frames are standard 11-bit, little-endian (Intel), cycle 100 ms.
 
-ID plan (lower ID = higher priority on CAN arbitration)::
-
-    0x010 SIM_Sync, 0x011 CHAN_Done, 0x012 SIM_Fault   sync, fault announcements
-    0x100+i ECU_AccelCmd_i                   commands
-    0x200+i PLANT_Radar_i, 0x280+i PLANT_Ego_i   sensors
-    0x400+j V2V_BSM_j, 0x480+2*dst+(dst-src-1) V2V_Rx_src_dst   V2V
-    0x600+i ECU_Status_i, 0x640 PLANT_CmdMonitor   status
+The IDs, code tables and E2E data IDs come from the step protocol (:mod:`bus.protocol`).
 
 End-to-end protection (AUTOSAR E2E profile 2 as ``cantools.autosar`` computes
 it): CRC in byte 0, 4-bit alive counter in the low nibble of byte 1.  Each
@@ -36,32 +30,31 @@ from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
 from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
 from cantools.database.conversion import BaseConversion
 
-MAX_FOLLOWERS = 63
+from bus.protocol import (
+    BITRATE,
+    CYCLE_TIME_MS,
+    E2E_ID_V2V_BASE,
+    E2E_PROFILE,
+    FAULT_KIND_CHOICES,
+    ID_ACCEL_CMD,
+    ID_CHAN_DONE,
+    ID_CMD_MONITOR,
+    ID_EGO,
+    ID_RADAR,
+    ID_SIM_FAULT,
+    ID_SIM_SYNC,
+    ID_STATUS,
+    ID_V2V_BSM,
+    MAX_FOLLOWERS,
+    MODE_CHOICES,
+    MONITOR_CHOICES,
+    PHASE_CHOICES,
+    v2v_rx_id,
+)
+
 DEFAULT_FOLLOWERS = 32
 DEFAULT_OUTPUT = "dbc/platoon.dbc"
-CYCLE_TIME_MS = 100
-BAUDRATE = 500_000
-
-# ID bases (see the module docstring).
-ID_SIM_SYNC = 0x010
-ID_CHAN_DONE = 0x011
-ID_ACCEL_CMD = 0x100
-ID_RADAR = 0x200
-ID_EGO = 0x280
-ID_V2V_BSM = 0x400
-ID_V2V_RX = 0x480
-ID_STATUS = 0x600
-ID_SIM_FAULT = 0x012
-ID_CMD_MONITOR = 0x640
-
-E2E_PROFILE = "P02"
-E2E_ID_V2V_BASE = 0x80
-
-MODE_CHOICES = {0: "CACC1", 1: "CACC2", 2: "CACC3", 3: "ACC", 7: "FAULT"}
-FAULT_KIND_CHOICES = {1: "LINK_DOWN", 2: "V2V_BLACKOUT", 3: "BURST_LOSS", 4: "V2V_DELAY", 5: "ECU_CRASH",
-                      6: "ECU_HANG", 7: "ECU_RESTART", 8: "FRAME_CORRUPT", 9: "FRAME_DROP", 10: "BABBLING_NODE",
-                      11: "NODE_BUS_OFF", 12: "RADAR_DROPOUT", 13: "RADAR_NOISE"}
-FALLBACK_CHOICES = {0: "OK", 1: "HOLD", 2: "DECEL"}
+BAUDRATE = BITRATE
 
 # Vector's standard GenMsgSendType enumeration.
 SEND_TYPES = [
@@ -137,11 +130,6 @@ def _message(frame_id: int, name: str, length: int, sender: str, signals: list[S
     )
 
 
-def v2v_rx_id(src: int, dst: int) -> int:
-    """Frame ID of the channel's forward of V2V_BSM_src to ECU_dst (src = dst-1 or dst-2)."""
-    return ID_V2V_RX + 2 * dst + (dst - src - 1)
-
-
 def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
     """The platoon database for ``followers`` followers (1..63) plus the leader."""
     if not 1 <= followers <= MAX_FOLLOWERS:
@@ -161,7 +149,7 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
         _message(ID_SIM_FAULT, "SIM_Fault", 7, "PLANT", [
             _sig("Index", 0, 8, receivers=["CHANNEL", *ecus], comment="Fault number in the run's fault list"),
             _sig("Kind", 8, 8, receivers=["CHANNEL", *ecus], choices=FAULT_KIND_CHOICES),
-            _sig("Phase", 16, 8, receivers=["CHANNEL", *ecus], choices={1: "START", 2: "END"}),
+            _sig("Phase", 16, 8, receivers=["CHANNEL", *ecus], choices=PHASE_CHOICES),
             _sig("Target", 24, 16, receivers=["CHANNEL", *ecus],
                  comment="Vehicle (0 = channel node), 0xF000 + i = a message of vehicle i, 0xFFFF = all"),
             _sig("Step", 40, 16, receivers=["CHANNEL", *ecus], comment="Low 16 bits of the step index"),
@@ -219,7 +207,7 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
         ], f"Status of follower {i}"))
     messages.append(_message(ID_CMD_MONITOR, "PLANT_CmdMonitor", 8, "PLANT", [
         _sig("Vehicle", 0, 8, receivers=[]),
-        _sig("State", 8, 8, receivers=[], choices=FALLBACK_CHOICES,
+        _sig("State", 8, 8, receivers=[], choices=MONITOR_CHOICES,
              comment="Command fallback: OK, HOLD (last command held), DECEL (comfortable braking)"),
         _sig("MissingSteps", 16, 8, receivers=[], comment="Steps without a valid command (saturating)"),
         _sig("RejectedCmds", 24, 8, receivers=[], comment="Commands rejected by the E2E check in this step"),

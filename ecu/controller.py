@@ -14,35 +14,13 @@ Notation follows the paper: ``w`` is the PD cut-off frequency w_K (eq. 13),
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import IntEnum
 from typing import Literal
+
+from bus.protocol import Mode
 
 Policy = Literal["dift", "fift"]
 Discretisation = Literal["exact", "literal"]
 
-
-class Mode(IntEnum):
-    """The four controllers of Fig. 2; values are the DBC's ECU_Status Mode choices."""
-
-    CACC1 = 0  # alpha = 1, beta = 1
-    CACC2 = 1  # alpha = 1, beta = 0
-    CACC3 = 2  # alpha = 0, beta = 1
-    ACC = 3  # alpha = 0, beta = 0
-
-    @classmethod
-    def from_links(cls, alpha: int, beta: int) -> "Mode":
-        return _MODE_OF[(alpha, beta)]
-
-    @property
-    def alpha(self) -> int:
-        return 1 if self in (Mode.CACC1, Mode.CACC2) else 0
-
-    @property
-    def beta(self) -> int:
-        return 1 if self in (Mode.CACC1, Mode.CACC3) else 0
-
-
-_MODE_OF = {(1, 1): Mode.CACC1, (1, 0): Mode.CACC2, (0, 1): Mode.CACC3, (0, 0): Mode.ACC}
 
 #: Table 1 of the paper: cut-off frequency w_K per mode (h_d = 1 s for all).
 TABLE1_W = {Mode.CACC1: 0.8, Mode.CACC2: 0.8, Mode.CACC3: 0.9, Mode.ACC: 1.45}

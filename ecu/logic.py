@@ -27,10 +27,8 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from bus.protocol import EGO_HOLD, FAULT, RADAR_HOLD, TRANSFER
 from ecu.controller import Controller, ControllerParams
-
-FAULT = 7  # ECU_Status Mode value of the fail-safe state (DBC choice FAULT)
-RADAR_HOLD, EGO_HOLD, TRANSFER = 1, 2, 4  # status flags
 _SAME = 0.0005  # half a step of the 0.001 m/s^2 command resolution
 
 

@@ -27,14 +27,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from bus import loss
+from bus.protocol import (
+    FAULT_KIND_CODES,
+    PHASE_END,
+    PHASE_START,
+    PROCESS_KINDS,
+    STEP_LOW_MASK,
+    TARGET_ALL,
+    TARGET_MESSAGE_FLAG,
+)
 from ecusim.scenario import FaultConfig, Scenario, check_fault, check_overlaps, parse_fault
 
-#: SIM_Fault Kind values (the DBC's choices)
-KIND_CODES = {"link_down": 1, "v2v_blackout": 2, "burst_loss": 3, "v2v_delay": 4, "ecu_crash": 5, "ecu_hang": 6,
-              "ecu_restart": 7, "frame_corrupt": 8, "frame_drop": 9, "babbling_node": 10, "node_bus_off": 11,
-              "radar_dropout": 12, "radar_noise": 13}
-#: faults the supervisor carries out on processes (the plant pauses at their edges in lockstep)
-PROCESS_KINDS = ("ecu_crash", "ecu_hang", "ecu_restart", "babbling_node", "node_bus_off")
 
 
 @dataclass(frozen=True)
@@ -275,13 +278,14 @@ def sim_fault_values(a: Active, phase: str, k: int) -> dict:
     f = a.fault
     target = getattr(f, "vehicle", None)
     if target is None and getattr(f, "message", None):
-        target = 0xF000 | int(re.search(r"\d+$", f.message).group())  # message's vehicle, flagged
+        target = TARGET_MESSAGE_FLAG | int(re.search(r"\d+$", f.message).group())  # message's vehicle, flagged
     if target is None and getattr(f, "node", None):
         target = 0 if f.node == "channel" else int(f.node[3:])
     if target is None:
         target = getattr(f, "dst", None)
-    return {"Index": a.index & 0xFF, "Kind": KIND_CODES[f.kind], "Phase": 1 if phase == "start" else 2,
-            "Target": 0xFFFF if target is None else target, "Step": k & 0xFFFF}
+    return {"Index": a.index & 0xFF, "Kind": FAULT_KIND_CODES[f.kind],
+            "Phase": PHASE_START if phase == "start" else PHASE_END,
+            "Target": TARGET_ALL if target is None else target, "Step": k & STEP_LOW_MASK}
 
 
-__all__ = ["FaultPlan", "Active", "KIND_CODES", "PROCESS_KINDS", "describe", "fault_events", "sim_fault_values"]
+__all__ = ["FaultPlan", "Active", "describe", "fault_events", "sim_fault_values"]

@@ -14,9 +14,8 @@ from typing import Annotated, Any, ClassVar, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from bus.protocol import FAULT_KINDS, FRAME_FAULT_MESSAGES, MAX_FOLLOWERS
 from ecu.controller import ControllerParams, Mode
-
-MAX_FOLLOWERS = 63  # what the 11-bit ID plan of dbc/platoon.dbc can address
 
 
 class ScenarioError(Exception):
@@ -283,10 +282,6 @@ FaultConfig = Annotated[
           BabblingNode, NodeBusOff, RadarDropout, RadarNoise],
     Field(discriminator="kind"),
 ]
-FAULT_KINDS = ("link_down", "v2v_blackout", "burst_loss", "v2v_delay", "ecu_crash", "ecu_hang", "ecu_restart",
-               "frame_corrupt", "frame_drop", "babbling_node", "node_bus_off", "radar_dropout", "radar_noise")
-#: which messages frame faults may name: (pattern, E2E-protected)
-FRAME_FAULT_MESSAGES = {"ECU_AccelCmd": True, "V2V_BSM": True, "PLANT_Radar": False, "PLANT_Ego": False}
 
 
 def parse_fault(data: Any) -> "FaultConfig":

@@ -411,7 +411,7 @@ class Supervisor:
                 self._process_faults(k)
 
     def _process_faults(self, k: int) -> None:
-        from ecusim.faults import PROCESS_KINDS
+        from bus.protocol import PROCESS_KINDS
 
         for a, phase in self.plan.edges(k):
             if a.kind not in PROCESS_KINDS or (a.index, phase) in self.done_edges:

@@ -18,10 +18,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from bus.protocol import MONITOR_DECEL as DECEL
+from bus.protocol import MONITOR_HOLD as HOLD
+from bus.protocol import MONITOR_OK as OK
 from ecu.logic import ramp
-
-OK, HOLD, DECEL = 0, 1, 2
-STATE_NAMES = {OK: "OK", HOLD: "HOLD", DECEL: "DECEL"}
 
 
 class CommandMonitor:

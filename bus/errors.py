@@ -1,0 +1,70 @@
+"""The project's one exception tree (like python-can's ``CanError``).
+
+Every error the project raises on purpose derives from :class:`EcuSimError`, whose
+``exit_status`` is what a command exits with when the error ends it; the CLI maps an error to
+its status in one place (:func:`exit_status`).  The statuses:
+
+====  ==========================================================================
+ 2    bad input: a scenario, a DBC, a command line (:class:`ConfigError`)
+ 1    the environment: a bus that is not there or went away, a hub that cannot
+      start, a run that failed (:class:`BusError`, :class:`RunError`)
+====  ==========================================================================
+"""
+
+from __future__ import annotations
+
+import can
+
+
+class EcuSimError(Exception):
+    """Root of every error the project raises; the message is one line."""
+
+    exit_status = 1
+
+
+class ConfigError(EcuSimError):
+    """Input that cannot be used (scenario key, file, command-line value): exit status 2."""
+
+    exit_status = 2
+
+
+class CodecError(EcuSimError, ValueError):
+    """A frame or value the DBC cannot represent (wrong length, NaN, ...)."""
+
+
+class UnknownMessage(CodecError, KeyError):
+    """A frame ID or message name that is not in the DBC."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class E2EError(CodecError):
+    """Misuse of end-to-end protection (e.g. no counter for a protected message)."""
+
+
+class BusError(EcuSimError):
+    """Something about the bus: it cannot be opened, or it went away."""
+
+
+class BusUnavailable(BusError, can.CanInitializationError):
+    """The bus cannot be opened (no hub listening, handshake failed)."""
+
+
+class BusLost(BusError, can.CanOperationError):
+    """The hub closed the connection (it stopped or died): the node should exit."""
+
+
+class HubError(BusError):
+    """The hub cannot start (address in use, a remote address without --allow-remote)."""
+
+
+class RunError(EcuSimError):
+    """A run that did not complete (a node died, a step timed out)."""
+
+
+def exit_status(exc: BaseException) -> int | None:
+    """The exit status for an error that ends a command, None for an unexpected one."""
+    if isinstance(exc, EcuSimError):
+        return exc.exit_status
+    return None

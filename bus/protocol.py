@@ -1,0 +1,119 @@
+"""The step protocol: every ID, counter rule and code table that crosses the bus, written once.
+
+The DBC generator (:mod:`bus.dbcgen`) builds ``dbc/platoon.dbc`` from these tables, and every
+node reads them (DESIGN sections 3-4).  Vehicle 0 is the leader, followers are 1..N.
+
+ID plan (lower ID = higher priority on CAN arbitration)::
+
+    0x010 SIM_Sync, 0x011 CHAN_Done, 0x012 SIM_Fault   sync, fault announcements
+    0x100+i ECU_AccelCmd_i                   commands
+    0x200+i PLANT_Radar_i, 0x280+i PLANT_Ego_i   sensors
+    0x400+j V2V_BSM_j, 0x480+2*dst+(dst-src-1) V2V_Rx_src_dst   V2V
+    0x600+i ECU_Status_i, 0x640 PLANT_CmdMonitor   status
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+#: followers the 11-bit ID plan can address (0x100 + i < 0x140, 0x480 + 2 * 63 + 1 < 0x500)
+MAX_FOLLOWERS = 63
+CYCLE_TIME_MS = 100
+BITRATE = 500_000  # the DBC bus's nominal bitrate
+
+# ---- IDs ----------------------------------------------------------------------------------
+
+ID_SIM_SYNC = 0x010
+ID_CHAN_DONE = 0x011
+ID_SIM_FAULT = 0x012
+ID_ACCEL_CMD = 0x100
+ID_RADAR = 0x200
+ID_EGO = 0x280
+ID_V2V_BSM = 0x400
+ID_V2V_RX = 0x480
+ID_STATUS = 0x600
+ID_CMD_MONITOR = 0x640
+
+
+def v2v_rx_id(src: int, dst: int) -> int:
+    """Frame ID of the channel's forward of V2V_BSM_src to ECU_dst (src = dst-1 or dst-2)."""
+    return ID_V2V_RX + 2 * dst + (dst - src - 1)
+
+
+# ---- counters and the step clock -----------------------------------------------------------
+
+#: SIM_Sync Step value that ends the run: every node exits
+END_OF_RUN = 0xFFFFFFFF
+COUNTER_MODULO = 16  # the 4-bit E2E alive counter
+STEP_LOW_MASK = 0xFFFF  # status and monitor frames carry the low 16 bits of the step
+
+
+def counter_of(k: int) -> int:
+    """The alive counter of step k's frames."""
+    return k % COUNTER_MODULO
+
+
+# ---- end-to-end protection -----------------------------------------------------------------
+
+E2E_PROFILE = "P02"  # AUTOSAR E2E profile 2 (DBC attribute E2EProfile)
+E2E_ID_V2V_BASE = 0x80  # E2EDataID of V2V_BSM_j is 0x80 + j; of ECU_AccelCmd_i, i
+
+
+# ---- code tables ---------------------------------------------------------------------------
+
+
+class Mode(IntEnum):
+    """The four controllers of the paper's Fig. 2; values are ECU_Status Mode's choices."""
+
+    CACC1 = 0  # alpha = 1, beta = 1
+    CACC2 = 1  # alpha = 1, beta = 0
+    CACC3 = 2  # alpha = 0, beta = 1
+    ACC = 3  # alpha = 0, beta = 0
+
+    @classmethod
+    def from_links(cls, alpha: int, beta: int) -> Mode:
+        return _MODE_OF[(alpha, beta)]
+
+    @property
+    def alpha(self) -> int:
+        return 1 if self in (Mode.CACC1, Mode.CACC2) else 0
+
+    @property
+    def beta(self) -> int:
+        return 1 if self in (Mode.CACC1, Mode.CACC3) else 0
+
+
+_MODE_OF = {(1, 1): Mode.CACC1, (1, 0): Mode.CACC2, (0, 1): Mode.CACC3, (0, 0): Mode.ACC}
+
+FAULT = 7  # ECU_Status Mode of the fail-safe state
+NO_STATUS = -2  # recorded mode of a follower whose ECU said nothing that step (crashed, hung, off)
+LEADER_MODE = -1  # recorded mode of vehicle 0
+#: ECU_Status Mode choices (the DBC's value table)
+MODE_CHOICES = {m.value: m.name for m in Mode} | {FAULT: "FAULT"}
+#: names of every recorded mode value (trajectory.csv, events, figures)
+MODE_NAMES = MODE_CHOICES | {NO_STATUS: "NONE", LEADER_MODE: "LEADER"}
+
+#: ECU_Status flag bits, as the plant records them (signal names RadarHold, EgoHold, Transfer)
+RADAR_HOLD, EGO_HOLD, TRANSFER = 1, 2, 4
+FLAG_SIGNALS = ((RADAR_HOLD, "RadarHold"), (EGO_HOLD, "EgoHold"), (TRANSFER, "Transfer"))
+FLAG_NAMES = ((RADAR_HOLD, "radar_hold"), (EGO_HOLD, "ego_hold"), (TRANSFER, "transfer"))
+
+#: PLANT_CmdMonitor State values
+MONITOR_OK, MONITOR_HOLD, MONITOR_DECEL = 0, 1, 2
+MONITOR_CHOICES = {MONITOR_OK: "OK", MONITOR_HOLD: "HOLD", MONITOR_DECEL: "DECEL"}
+
+#: fault kinds and their SIM_Fault Kind codes (the scenario's ``faults:`` list uses the names)
+FAULT_KIND_CODES = {"link_down": 1, "v2v_blackout": 2, "burst_loss": 3, "v2v_delay": 4, "ecu_crash": 5,
+                    "ecu_hang": 6, "ecu_restart": 7, "frame_corrupt": 8, "frame_drop": 9, "babbling_node": 10,
+                    "node_bus_off": 11, "radar_dropout": 12, "radar_noise": 13}
+FAULT_KINDS = tuple(FAULT_KIND_CODES)
+FAULT_KIND_CHOICES = {code: name.upper() for name, code in FAULT_KIND_CODES.items()}
+#: faults the supervisor carries out on processes (the plant pauses at their edges in lockstep)
+PROCESS_KINDS = ("ecu_crash", "ecu_hang", "ecu_restart", "babbling_node", "node_bus_off")
+#: SIM_Fault Phase values
+PHASE_START, PHASE_END = 1, 2
+PHASE_CHOICES = {PHASE_START: "START", PHASE_END: "END"}
+#: SIM_Fault Target values other than a vehicle number
+TARGET_MESSAGE_FLAG, TARGET_ALL = 0xF000, 0xFFFF
+#: messages frame faults may name: base name -> E2E protected
+FRAME_FAULT_MESSAGES = {"ECU_AccelCmd": True, "V2V_BSM": True, "PLANT_Radar": False, "PLANT_Ego": False}
