@@ -16,15 +16,37 @@ its E2E check is forwarded as it is, for the receiver to reject.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import can
+import numpy as np
 
 from bus import loss
 from bus.codec import Codec
-from ecu.node import END_OF_RUN
+from bus.protocol import COUNTER_MODULO, END_OF_RUN
+
+
+class ChannelFaults(Protocol):
+    """What the channel emulator asks the run's fault plan."""
+
+    def __bool__(self) -> bool: ...
+
+    def bsm_expected(self, j: int, k: int) -> bool:
+        """Whether V2V_BSM_j of step k reaches the bus (the open step waits for the expected ones)."""
+        ...
+
+    def link_mask(self, k: int) -> np.ndarray | None:
+        """Links the faults take down at step k (True = lost), or None; called once per decided step."""
+        ...
+
+    def v2v_delay(self, k: int) -> float:
+        """How long (s of wall clock) the forwards of step k are held back."""
+        ...
 
 
 class ChannelCore:
-    def __init__(self, codec: Codec, channel: loss.Channel, followers: int, plan=None) -> None:
+    def __init__(self, codec: Codec, channel: loss.Channel, followers: int,
+                 plan: ChannelFaults | None = None) -> None:
         self.codec = codec
         self.channel = channel
         self.plan = plan
@@ -70,7 +92,7 @@ class ChannelCore:
             if j == 0:
                 self.leader_next = entry  # the plant sends it just before SIM_Sync(k)
             elif self.k is not None:
-                if d.e2e_ok and d.counter != self.k % 16:
+                if d.e2e_ok and d.counter != self.k % COUNTER_MODULO:
                     return []  # a valid BSM of an earlier step: late
                 self.bsm[j] = entry
                 if len(self.bsm) == self.expected:

@@ -3,22 +3,46 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import can
+from can.util import cast_from_string
+
+from bus.errors import BusLost, BusUnavailable, EcuSimError
+from bus.factory import BusSpec
+from bus.factory import open_bus as factory_open
+from bus.hub import DEFAULT_CHANNEL, DEFAULT_PORT
 
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "platoon.dbc"
-DEFAULT_CHANNEL = "vcan0"
-DEFAULT_PORT = 29536
 
 
-class ToolError(Exception):
+class ToolError(EcuSimError):
     """A user or environment error: printed as one line, exit status ``code``."""
 
     def __init__(self, message: str, code: int = 2) -> None:
         super().__init__(message)
-        self.code = code
+        self.code = self.exit_status = code
+
+
+@dataclass(frozen=True)
+class ScenarioBus:
+    """What a bus tool takes from a scenario file: its bus and its DBC."""
+
+    bus: BusSpec
+    dbc: Path
+
+
+#: reads a scenario file for ``--scenario`` (given by the layer that knows scenarios, ecusim.cli,
+#: as the parser default ``scenario_bus``); raises an EcuSimError with one line
+ScenarioLoader = Callable[[str], ScenarioBus]
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,23 +59,18 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                    help="give up opening the bus after S seconds (default 5)")
 
 
-def _cast(text: str):
-    from can.util import cast_from_string
-
-    return cast_from_string(text)
-
-
-def bus_config(args: argparse.Namespace):
-    """(BusConfig, Scenario or None) from the bus options."""
-    from ecusim.scenario import BusConfig, ScenarioError, load_scenario
-
+def bus_config(args: argparse.Namespace) -> tuple[BusSpec, ScenarioBus | None]:
+    """(the bus to open, the scenario's bus and DBC or None) from the bus options."""
     scenario = None
-    base = BusConfig()
+    base = BusSpec()
     if getattr(args, "scenario", None):
+        loader: ScenarioLoader | None = getattr(args, "scenario_bus", None)
+        if loader is None:
+            raise ToolError("--scenario needs the ecu-sim command (`ecu-sim dump --scenario FILE`)")
         try:
-            scenario = load_scenario(args.scenario)
-        except ScenarioError as exc:
-            raise ToolError(str(exc)) from None
+            scenario = loader(args.scenario)
+        except EcuSimError as exc:
+            raise ToolError(str(exc), code=exc.exit_status) from None
         base = scenario.bus
     interface = args.interface or base.interface
     channel = args.channel or base.channel
@@ -64,27 +83,25 @@ def bus_config(args: argparse.Namespace):
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
             raise ToolError(f"--bus-option {item!r}: expected KEY=VALUE")
-        options[key.strip()] = _cast(value)
-    return BusConfig(interface=interface, channel=channel, options=options), scenario
+        options[key.strip()] = cast_from_string(value)
+    return BusSpec(interface=interface, channel=channel, options=options), scenario
 
 
-def channel_name(cfg) -> str:
+def channel_name(cfg: BusSpec) -> str:
     """The channel name the tools print and log (candump's interface column)."""
     name = str(cfg.channel) if cfg.channel is not None else DEFAULT_CHANNEL
     return "_".join(name.split()) or DEFAULT_CHANNEL
 
 
-def open_bus(cfg, timeout: float = 5.0, **overrides):
+def open_bus(cfg: BusSpec, timeout: float = 5.0, **overrides: Any) -> can.BusABC:
     """Open through the project's bus factory; BusUnavailable becomes a one-line ToolError (exit 1)."""
-    from bus.factory import BusUnavailable, open_bus as factory_open
-
     try:
         return factory_open(cfg, timeout=timeout, **overrides)
     except BusUnavailable as exc:
         raise ToolError(str(exc).strip().splitlines()[0] if str(exc).strip() else "bus unavailable", code=1) from None
 
 
-def describe(cfg) -> str:
+def describe(cfg: BusSpec) -> str:
     """Where the bus is, for the tools' one-line banner: ``vcan0 (hub 127.0.0.1:29536)``."""
     if cfg.interface in ("hub", "socketcand"):
         host = cfg.options.get("host", "127.0.0.1")
@@ -100,12 +117,6 @@ def banner(tool: str, text: str) -> None:
 
 def bus_lost_types() -> tuple[type[BaseException], ...]:
     """Exceptions meaning the bus went away under a tool: the factory's BusLost and any can.CanError."""
-    import can
-
-    try:
-        from bus.factory import BusLost
-    except ImportError:  # pragma: no cover - only before the factory exists
-        return (can.CanError,)
     return (BusLost, can.CanError)
 
 
@@ -127,23 +138,23 @@ class StopSignals:
         self.signum: int | None = None
         self._old: dict[int, object] = {}
 
-    def _handler(self, signum, frame) -> None:
+    def _handler(self, signum: int, frame: FrameType | None) -> None:
         self.signum = signum
         self.event.set()
 
-    def __enter__(self) -> "StopSignals":
+    def __enter__(self) -> StopSignals:
         if threading.current_thread() is threading.main_thread():
             for s in self.SIGNALS:
                 self._old[s] = signal.signal(s, self._handler)
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         for s, old in self._old.items():
             signal.signal(s, old)
         self._old.clear()
 
 
-def shutdown_quietly(bus) -> None:
+def shutdown_quietly(bus: can.BusABC) -> None:
     """``bus.shutdown()``, ignoring errors from a bus that is already gone."""
     try:
         bus.shutdown()
@@ -153,8 +164,6 @@ def shutdown_quietly(bus) -> None:
 
 def stdout_gone() -> int:
     """The reader of our stdout went away (``ecu-sim dump | head``): silence stdout, exit 141 like SIGPIPE."""
-    import os
-
     try:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     except OSError:
@@ -166,7 +175,8 @@ def report_error(tool: str, message: str) -> None:
     print(f"ecu-sim {tool}: error: {message}", file=sys.stderr, flush=True)
 
 
-def run_on_bus(tool: str, cfg, open_timeout: float, start, what: str) -> int:
+def run_on_bus(tool: str, cfg: BusSpec, open_timeout: float,
+               start: Callable[[can.BusABC], Callable[[threading.Event], None]], what: str) -> int:
     """Open the bus, ``start(bus)`` -> ``go(stop_event)``, announce ``what``, run until stopped;
     one error line and exit 1 when the bus goes away, 141 when stdout is closed."""
     with StopSignals() as signals:

@@ -25,15 +25,15 @@ import select
 import socket
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
 
 import can
 from can.interfaces.socketcand import SocketCanDaemonBus
 
+from bus.errors import BusLost, BusUnavailable
 from bus.hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT
-
-if TYPE_CHECKING:
-    from ecusim.scenario import BusConfig
 
 log = logging.getLogger(__name__)
 
@@ -47,12 +47,17 @@ _GONE = select.POLLHUP | select.POLLERR | getattr(select, "POLLRDHUP", 0)
 _FRAME_RE = re.compile(r"<\s*frame\s+([0-9A-Fa-f]{1,8})\s+(\d+(?:\.\d*)?)\s+([0-9A-Fa-f ]*?)\s*>")
 
 
-class BusUnavailable(can.CanInitializationError):
-    """The bus cannot be opened (no hub listening, handshake failed); the message is one line."""
+@dataclass(frozen=True)
+class BusSpec:
+    """Which python-can bus to open: ``interface`` (``hub`` = the project's hub, ``socketcand``,
+    or any python-can interface), ``channel`` and the interface's keyword ``options``."""
 
+    interface: str = "hub"
+    channel: str | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
 
-class BusLost(can.CanOperationError):
-    """The hub closed the connection (it stopped or died): the node should exit."""
+    def with_options(self, **options: Any) -> BusSpec:
+        return BusSpec(self.interface, self.channel, {**self.options, **options})
 
 
 class FrameParser:
@@ -469,7 +474,7 @@ def quiet_stock_client() -> None:
         logger.addFilter(_DropIncompleteWarnings())
 
 
-def open_bus(cfg: "BusConfig | None" = None, *, timeout: float = 5.0, **overrides: Any) -> can.BusABC:
+def open_bus(cfg: BusSpec | None = None, *, timeout: float = 5.0, **overrides: Any) -> can.BusABC:
     """Open the bus the scenario's ``bus:`` section names; ``overrides`` win over its options.
 
     ``interface: hub`` (default) / ``socketcand``: a :class:`HubBus` to ``options.host``
@@ -478,9 +483,7 @@ def open_bus(cfg: "BusConfig | None" = None, *, timeout: float = 5.0, **override
     line) if the bus cannot be opened, within ``timeout`` seconds for the hub.
     """
     if cfg is None:
-        from ecusim.scenario import BusConfig
-
-        cfg = BusConfig()
+        cfg = BusSpec()
     options = {**cfg.options, **overrides}
     interface = options.pop("interface", None) or cfg.interface
     channel = options.pop("channel", None) or cfg.channel

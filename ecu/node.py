@@ -3,7 +3,7 @@
 On ``SIM_Sync(k)`` the ECU takes the radar and ego frames of step k and the V2V
 frames the channel delivered for step k-1 (DESIGN section 3): a V2V frame
 counts (alpha or beta = 1) only if its E2E CRC is valid and its alive counter
-is (k-1) mod 16.  It runs the ECU application (:class:`ecu.logic.EcuLogic`:
+is (k-1) mod 16 (lockstep; the timing strategy, :mod:`bus.timing`, says what is fresh).  It runs the ECU application (:class:`ecu.logic.EcuLogic`:
 the controller and its fail-safe rules) and answers with its BSM, its
 acceleration command and its status, in that order (the BSMs are on the
 critical path through the channel emulator).  Frame faults of the run's fault
@@ -14,16 +14,27 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Protocol
 
 import can
 
 from bus.codec import Codec
+from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, STEP_LOW_MASK, TRANSFER
+from bus.timing import Lockstep, Timing
 from ecu.controller import ControllerParams
-from ecu.logic import EGO_HOLD, RADAR_HOLD, TRANSFER, EcuLogic, FailSafeParams
+from ecu.logic import EcuLogic, FailSafeParams
 
 log = logging.getLogger(__name__)
 
-END_OF_RUN = 0xFFFFFFFF  # SIM_Sync Step value that ends the run: every node exits
+
+class EcuFaults(Protocol):
+    """What an ECU asks the run's fault plan: the frame faults on what it sends."""
+
+    def __bool__(self) -> bool: ...
+
+    def tx(self, message: str, k: int, frame: can.Message) -> can.Message | None:
+        """The frame as it goes on the bus at step k: None (dropped), corrupted or unchanged."""
+        ...
 
 
 @dataclass
@@ -37,12 +48,10 @@ class _Rx:
 class EcuCore:
     """Follower ``vehicle``'s ECU: decodes its frames by DBC name, runs the controller."""
 
-    def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, max_age_s: float | None = None,
-                 failsafe: FailSafeParams = FailSafeParams(), plan=None) -> None:
-        """``max_age_s`` None: lockstep freshness (the frame's counter is that of step k-1);
-        a number: real-time freshness by age (received at most that long before SIM_Sync, from
-        step k-1 or k-2, and not a repeat of the counter already used).  ``plan``: the run's
-        :class:`ecusim.faults.FaultPlan` (frame faults on this ECU's frames)."""
+    def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, timing: Timing = Lockstep(),
+                 failsafe: FailSafeParams = FailSafeParams(), plan: EcuFaults | None = None) -> None:
+        """``timing`` says which V2V frames are fresh; ``plan``: the run's fault plan (frame faults
+        on this ECU's frames)."""
         self.codec = codec
         self.vehicle = i = vehicle
         self.logic = EcuLogic(params, failsafe, vehicle, codec.quantizer(f"ECU_AccelCmd_{i}", "AccelCmd"))
@@ -60,7 +69,7 @@ class EcuCore:
         self.radar: dict | None = None
         self.ego: dict | None = None
         self.rx: dict[int, _Rx] = {}
-        self.max_age_s = max_age_s
+        self.timing = timing
         self.used_counter: dict[int, int | None] = {}
         self.sync_stamp = 0.0
         self.rejected = 0  # frames rejected (E2E or freshness) since the last step
@@ -84,7 +93,7 @@ class EcuCore:
             self.ego = self.codec.decode(frame).signals
         elif fid in self.id_rx:
             d = self.codec.decode(frame)
-            self.rx[self.id_rx[fid]] = _Rx(d.signals["Accel"], d.counter, bool(d.e2e_ok), frame.timestamp)
+            self.deliver(self.id_rx[fid], d.signals["Accel"], d.counter, bool(d.e2e_ok), frame.timestamp)
         elif fid == self.id_sync:
             k = self.codec.decode(frame).signals["Step"]
             self.sync_stamp = frame.timestamp
@@ -94,16 +103,22 @@ class EcuCore:
             return self.step(int(k))
         return []
 
+    def deliver(self, hop: int, accel: float, counter: int | None, e2e_ok: bool, stamp: float = 0.0) -> None:
+        """A V2V frame from predecessor i-hop was received (the newest of each hop is kept for the next step)."""
+        self.rx[hop] = _Rx(accel, counter, e2e_ok, stamp)
+
+    def taken(self) -> dict[int, float]:
+        """The received V2V accelerations, by hop, removed from the receive buffer (the twin's
+        fast path takes them over after a step the frame engine ran)."""
+        out = {hop: rx.accel for hop, rx in self.rx.items()}
+        self.rx.clear()
+        return out
+
     def _v2v(self, hop: int, k: int) -> float | None:
         rx = self.rx.pop(hop, None)
         if rx is None:
             return None
-        if self.max_age_s is None:
-            fresh = rx.counter == (k - 1) % 16
-        else:
-            fresh = (self.sync_stamp - rx.stamp <= self.max_age_s and rx.counter != self.used_counter.get(hop)
-                     and rx.counter is not None and (k - 1 - rx.counter) % 16 <= 1)
-        if rx.ok and fresh:
+        if rx.ok and self.timing.v2v_fresh(rx.counter, k, self.sync_stamp - rx.stamp, self.used_counter.get(hop)):
             self.used_counter[hop] = rx.counter
             return rx.accel
         self.rejected += 1
@@ -126,7 +141,7 @@ class EcuCore:
             enc(bsm, {"Position": out.position, "Accel": u}, counter=k),
             enc(cmd, {"AccelCmd": u}, counter=k),
             enc(status, {"Mode": out.mode, "Alpha": out.alpha, "Beta": out.beta, "SpacingError": out.e,
-                         "RejectedFrames": min(self.rejected, 255), "Step": k & 0xFFFF,
+                         "RejectedFrames": min(self.rejected, 255), "Step": k & STEP_LOW_MASK,
                          "RadarHold": int(bool(f & RADAR_HOLD)), "EgoHold": int(bool(f & EGO_HOLD)),
                          "Transfer": int(bool(f & TRANSFER))}, counter=k),
         ]

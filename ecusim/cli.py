@@ -3,20 +3,25 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import os
 import sys
 import time
 from pathlib import Path
+from types import ModuleType
 
+from bus import busload, dbcgen, hub, recorder, sniffer
+from bus.cli_common import ScenarioBus
+from bus.errors import ConfigError, exit_status
+from ecusim import analysis, compare, node_cli, params
+from ecusim.metrics import write_run
 from ecusim.scenario import Scenario, ScenarioError, load_scenario
+from ecusim.supervisor import Supervisor
+from ecusim.twin import run_twin
 
 log = logging.getLogger("ecusim")
 
-
-class CliError(Exception):
-    """A user error: printed as one line, exit status 2."""
+CliError = ConfigError  # a user error: printed as one line, exit status 2
 
 
 def _run_folder(sc: Scenario, out: str | None) -> Path:
@@ -31,14 +36,10 @@ def _run_folder(sc: Scenario, out: str | None) -> Path:
     return folder
 
 
-def load_codec(sc: Scenario):
-    from bus.codec import Codec
-
-    codec = Codec.load(sc.dbc)
-    if f"ECU_AccelCmd_{sc.platoon.followers}" not in {m.name for m in codec.db.messages}:
-        raise ScenarioError(f"platoon.followers: {sc.platoon.followers} followers, but {sc.dbc} "
-                            f"defines fewer (regenerate it with `ecu-sim dbc --followers N`)")
-    return codec
+def scenario_bus(path: str) -> ScenarioBus:
+    """What the bus tools' ``--scenario FILE`` takes from a scenario: its bus and its DBC."""
+    sc = load_scenario(path)
+    return ScenarioBus(params.bus_spec(sc), sc.dbc)
 
 
 def _headline(s: dict) -> str:
@@ -66,23 +67,20 @@ def _fault_line(s: dict) -> str:
 
 
 def cmd_twin(args: argparse.Namespace, note: str | None = None) -> int:
-    from ecusim.metrics import write_run
-    from ecusim.twin import run_twin
-
     sc = load_scenario(args.scenario)
     if args.seed is not None:
         sc = sc.model_copy(update={"seed": args.seed})
     if note:
         print(note, file=sys.stderr)
     try:
-        codec = load_codec(sc)
+        codec = params.load_codec(sc)
         result = run_twin(sc, codec)
     except ScenarioError as exc:
         raise ScenarioError(f"{args.scenario}: {exc}") from None
     folder = _run_folder(sc, args.out)
     s = write_run(result, folder, extra={"engine": "twin"})
     if not args.no_figures:
-        from ecusim.figures import write_figures
+        from ecusim.figures import write_figures  # matplotlib: an optional heavy import
 
         write_figures(result, folder)
     print(f"run folder: {folder}")
@@ -91,18 +89,14 @@ def cmd_twin(args: argparse.Namespace, note: str | None = None) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from ecusim.supervisor import Supervisor
-
     sc = load_scenario(args.scenario)
     if args.seed is not None:
         sc = sc.model_copy(update={"seed": args.seed})
     if args.port is not None:
         sc = sc.model_copy(update={"bus": sc.bus.model_copy(update={"options": {**sc.bus.options, "port": args.port}})})
     try:
-        codec = load_codec(sc)
-        from ecusim import build
-
-        build.start(sc)  # validate the leader profile and duration before starting processes
+        codec = params.load_codec(sc)
+        params.start(sc)  # validate the leader profile and duration before starting processes
     except ScenarioError as exc:
         raise ScenarioError(f"{args.scenario}: {exc}") from None
     folder = _run_folder(sc, args.out)
@@ -127,29 +121,26 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_dbc(args: argparse.Namespace) -> int:
-    from bus import dbcgen
-
     argv = ["--followers", str(args.followers), "--output", args.output]
     return dbcgen.main(argv) or 0
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from ecusim import analysis
-
     sc = load_scenario(args.scenario)
-    p = sc.controller_params()
+    p = params.controller_params(sc)
     result = analysis.analyze(p.w, p.h_d, p.T)
     print(analysis.format_report(result))
     return 0
 
 
-TOOLS = (
-    ("bus", "bus.hub", "run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1"),
-    ("dump", "bus.sniffer", "candump-style live sniffer on any bus the factory can open"),
-    ("busload", "bus.busload", "per-ID frame rates and bus load, like can-utils' canbusload"),
-    ("record", "bus.recorder", "record every frame of a bus to a candump -L log"),
-    ("node", "ecusim.nodes", "run one node (plant, channel or an ECU) against a running bus"),
-    ("compare", "ecusim.compare", "run scenarios (and seeds) and write a report comparing them"),
+#: commands whose module offers add_arguments(parser) and run(args) -> int
+TOOLS: tuple[tuple[str, ModuleType, str], ...] = (
+    ("bus", hub, "run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1"),
+    ("dump", sniffer, "candump-style live sniffer on any bus the factory can open"),
+    ("busload", busload, "per-ID frame rates and bus load, like can-utils' canbusload"),
+    ("record", recorder, "record every frame of a bus to a candump -L log"),
+    ("node", node_cli, "run one node (plant, channel or an ECU) against a running bus"),
+    ("compare", compare, "run scenarios (and seeds) and write a report comparing them"),
 )
 
 
@@ -176,17 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("analyze", help="string stability and discrete stability of the scenario's controller")
     p.add_argument("scenario")
     p.set_defaults(func=cmd_analyze)
-    # Bus tools: each module offers add_arguments(parser) and run(args) -> int.
-    for name, module, help_text in TOOLS:
-        try:
-            mod = importlib.import_module(module)
-        except ImportError as exc:
-            if exc.name != module:
-                raise
-            continue
+    for name, mod, help_text in TOOLS:
         p = sub.add_parser(name, help=help_text, description=mod.__doc__.splitlines()[0] if mod.__doc__ else None)
         mod.add_arguments(p)
-        p.set_defaults(func=mod.run)
+        p.set_defaults(func=mod.run, scenario_bus=scenario_bus)
     p = sub.add_parser("dbc", help="generate the platoon DBC with cantools")
     p.add_argument("--followers", type=int, default=32)
     p.add_argument("--output", default="dbc/platoon.dbc")
@@ -199,21 +183,17 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
-        return args.func(args)
-    except (ScenarioError, CliError) as exc:
-        print(f"ecu-sim: error: {exc}", file=sys.stderr)
-        return 2
+        status: int = args.func(args)
+        return status
     except BrokenPipeError:  # e.g. `ecu-sim analyze ... | head`
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
     except Exception as exc:
-        from bus.codec import CodecError
-        from bus.factory import BusLost, BusUnavailable
-
-        if isinstance(exc, (BusUnavailable, BusLost, CodecError)):
-            print(f"ecu-sim: error: {exc}", file=sys.stderr)
-            return 1
-        raise
+        code = exit_status(exc)  # the one place an error becomes an exit status
+        if code is None:
+            raise
+        print(f"ecu-sim: error: {exc}", file=sys.stderr)
+        return code
     except KeyboardInterrupt:
         print("ecu-sim: interrupted", file=sys.stderr)
         return 130

@@ -280,7 +280,9 @@ def load_run(folder: Path, codec):
     import yaml
 
     from bus import loss
-    from ecusim.twin import MODE_NAMES, RunResult, mode_switch_events
+    from bus.protocol import MODE_NAMES
+    from ecusim.result import RunResult
+    from plant.record import mode_switch_events
 
     folder = Path(folder)
     sc = parse_scenario(yaml.safe_load((folder / "scenario.yaml").read_text()), folder, str(folder / "scenario.yaml"))
@@ -587,8 +589,9 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from bus.errors import ConfigError as CliError
     from ecusim import report
-    from ecusim.cli import CliError, load_codec
+    from ecusim.params import load_codec
 
     seeds = _seeds(args)
     if not seeds or args.seeds < 1:

@@ -24,6 +24,7 @@ import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+import can
 import numpy as np
 
 from bus import loss
@@ -36,7 +37,7 @@ from bus.protocol import (
     TARGET_ALL,
     TARGET_MESSAGE_FLAG,
 )
-from ecusim.scenario import FaultConfig, Scenario, check_fault, check_overlaps, parse_fault
+from ecusim.scenario import FaultConfig, Scenario, ScenarioError, check_fault, check_overlaps, parse_fault
 
 
 
@@ -101,16 +102,12 @@ class FaultPlan:
             check_fault(fault, self.followers, self.sc.timing.mode)
             check_overlaps([a.fault for a in self.faults] + [fault], self.dt, first_new=len(self.faults))
         except ValueError as exc:
-            from ecusim.scenario import ScenarioError
-
             raise ScenarioError(f"fault: {exc}") from None
         return self._append(fault, now)
 
     def _append(self, fault: FaultConfig, now: int | None) -> Active:
         k0, k1 = fault.window(self.dt)
         if now is not None and k0 < now:
-            from ecusim.scenario import ScenarioError
-
             raise ScenarioError(f"fault {fault.kind}: starts at step {k0}, before the current step {now}")
         a = Active(len(self.faults), fault, k0, k1)
         self.faults.append(a)
@@ -144,6 +141,14 @@ class FaultPlan:
         """The faults that end ('end') or start ('start') at step k, ends first (a process that
         one fault releases at k may be taken by the next)."""
         return [(a, "end") for a in self.faults if a.k1 == k] + [(a, "start") for a in self.faults if a.k0 == k]
+
+    def announcements(self, k: int) -> list[dict]:
+        """SIM_Fault signal values of the edges at step k (sent before the step's sensor frames)."""
+        return [sim_fault_values(a, phase, k) for a, phase in self.edges(k)]
+
+    def edge_events(self, k: int) -> list[dict]:
+        """``fault_start`` / ``fault_end`` events of step k."""
+        return fault_events(self, k)
 
     def process_edges(self) -> set[int]:
         """Steps at which the supervisor must act on a process (the plant pauses before them)."""
@@ -211,8 +216,6 @@ class FaultPlan:
         a = self.corruption(message, k)
         if a is None:
             return frame
-        import can
-
         return can.Message(arbitration_id=frame.arbitration_id, data=self.corrupt(a, k, bytes(frame.data)),
                            is_extended_id=frame.is_extended_id, timestamp=frame.timestamp)
 

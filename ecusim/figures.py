@@ -10,9 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ecu.controller import Mode  # noqa: E402
-from ecu.logic import FAULT  # noqa: E402
-from ecusim.twin import NO_STATUS, RunResult  # noqa: E402
+from bus.protocol import FAULT, NO_STATUS, Mode  # noqa: E402
+from ecusim.result import RunResult  # noqa: E402
 
 
 def write_figures(r: RunResult, folder: Path) -> list[Path]:

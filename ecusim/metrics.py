@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from ecu.controller import Mode
+from bus.protocol import FAULT, MODE_NAMES, NO_STATUS, Mode
+from ecusim.faults import FaultPlan, describe
+from ecusim.result import RunResult
 from ecusim.scenario import dump_scenario
-from ecu.logic import FAULT
-from ecusim.twin import MODE_NAMES, NO_STATUS, RunResult
 
 TRAJECTORY_COLUMNS = ("t", "vehicle", "x", "v", "a", "u", "mode", "alpha", "beta", "spacing_error", "speed_error")
 
@@ -63,7 +64,6 @@ def summary(r: RunResult) -> dict:
     if r.scenario.faults or any(e["event"].startswith(("fault_", "command_", "fallback_")) for e in r.events):
         out["failsafe"] = failsafe_summary(r)
     if r.scenario.faults:
-        from ecusim.faults import FaultPlan, describe
 
         out["faults"] = describe(FaultPlan(r.scenario))
     return out
@@ -72,7 +72,6 @@ def summary(r: RunResult) -> dict:
 def failsafe_summary(r: RunResult) -> dict:
     """Per follower: steps on the plant's command fallback and in the ECU's FAULT state, and the
     largest change of applied acceleration between steps (the jump a restart must not make)."""
-    from collections import Counter
 
     count = Counter((e["event"], e.get("vehicle")) for e in r.events)
     jerk = np.abs(np.diff(r.a[:, 1:], axis=0)) / r.scenario.dt if len(r.t) > 1 else np.zeros((0, r.followers))

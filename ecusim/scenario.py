@@ -8,17 +8,18 @@ line that names the file and the offending key.  Relative paths in a scenario
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
+from bus.errors import ConfigError
 from bus.protocol import FAULT_KINDS, FRAME_FAULT_MESSAGES, MAX_FOLLOWERS
-from ecu.controller import ControllerParams, Mode
 
 
-class ScenarioError(Exception):
+class ScenarioError(ConfigError):
     """A scenario that cannot be run; the message is one line naming the key or file."""
 
 
@@ -99,8 +100,17 @@ class GilbertElliottLoss(_Strict):
     loss_bad: Prob = 1.0
 
 
+class TraceLoss(_Strict):
+    """Replay recorded decisions: a CSV with the header ``step,src,dst,delivered`` and one row per
+    (step, link) that differs from ``default`` (relative paths: from the scenario's folder)."""
+
+    model: Literal["trace"]
+    path: Path
+    default: bool = True
+
+
 LossConfig = Annotated[
-    Union[PerfectLoss, BernoulliLoss, DistanceLoss, GilbertElliottLoss],
+    Union[PerfectLoss, BernoulliLoss, DistanceLoss, GilbertElliottLoss, TraceLoss],
     Field(discriminator="model"),
 ]
 
@@ -286,8 +296,6 @@ FaultConfig = Annotated[
 
 def parse_fault(data: Any) -> "FaultConfig":
     """One fault from a mapping (the pytest API's faults in code); ScenarioError on bad input."""
-    from pydantic import TypeAdapter
-
     try:
         return TypeAdapter(FaultConfig).validate_python(data)
     except ValidationError as exc:
@@ -364,18 +372,6 @@ class Scenario(_Strict):
                              f"(dt = {self.dt} s)")
         return self
 
-    def controller_params(self) -> ControllerParams:
-        c = self.controller
-        return ControllerParams(
-            w={m: getattr(c.w, m.name) for m in Mode},
-            h_d=c.h_d,
-            L=c.L,
-            T=self.dt,
-            vehicle_length=self.platoon.vehicle_length,
-            policy=c.policy,
-            discretisation=c.discretisation,
-        )
-
     def steps(self, profile_duration: float) -> int:
         """Number of control steps: the scenario's duration, else the profile's."""
         duration = self.duration if self.duration is not None else profile_duration
@@ -384,8 +380,6 @@ class Scenario(_Strict):
 
 def check_fault(f, followers: int, timing: str, where: str = "fault") -> None:
     """The checks of a fault that need the platoon: vehicles, links, messages, nodes exist."""
-    import re
-
     n = followers
     if getattr(f, "vehicle", None) is not None and f.vehicle > n:
         raise ValueError(f"{where}.vehicle: vehicle {f.vehicle} does not exist (followers: {n})")
@@ -460,7 +454,7 @@ def _format_error(exc: ValidationError) -> str:
     return f"{loc}: {msg}" if loc else msg
 
 
-_UNION_TAGS = {"perfect", "bernoulli", "distance", "gilbert_elliott", *FAULT_KINDS}
+_UNION_TAGS = {"perfect", "bernoulli", "distance", "gilbert_elliott", "trace", *FAULT_KINDS}
 
 
 def parse_scenario(data: Any, base_dir: Path, source: str = "<scenario>") -> Scenario:
@@ -471,13 +465,17 @@ def parse_scenario(data: Any, base_dir: Path, source: str = "<scenario>") -> Sce
         sc = Scenario.model_validate(data)
     except ValidationError as exc:
         raise ScenarioError(f"{source}: {_format_error(exc)}") from None
-    sc = sc.model_copy(
-        update={
-            "leader": sc.leader.model_copy(update={"profile": (base_dir / sc.leader.profile).resolve()}),
-            "dbc": (base_dir / sc.dbc).resolve(),
-        }
-    )
-    for key, path in (("leader.profile", sc.leader.profile), ("dbc", sc.dbc)):
+    update: dict[str, Any] = {
+        "leader": sc.leader.model_copy(update={"profile": (base_dir / sc.leader.profile).resolve()}),
+        "dbc": (base_dir / sc.dbc).resolve(),
+    }
+    files = [("leader.profile", update["leader"].profile), ("dbc", update["dbc"])]
+    if isinstance(sc.channel.loss, TraceLoss):
+        trace = sc.channel.loss.model_copy(update={"path": (base_dir / sc.channel.loss.path).resolve()})
+        update["channel"] = sc.channel.model_copy(update={"loss": trace})
+        files.append(("channel.loss.path", trace.path))
+    sc = sc.model_copy(update=update)
+    for key, path in files:
         if not path.is_file():
             raise ScenarioError(f"{source}: {key}: file not found: {path}")
     return sc

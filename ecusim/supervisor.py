@@ -19,6 +19,7 @@ the step on the plant's clock.  :meth:`Supervisor.start`, :meth:`advance`,
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import logging
 import multiprocessing as mp
@@ -30,10 +31,16 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 
 from bus.codec import Codec
-from ecu.controller import Mode
-from ecusim import nodes
+from bus.errors import BusError, RunError
+from bus.factory import BusSpec, open_bus
+from bus.hub import check_host
+from bus.protocol import PROCESS_KINDS
+from bus.stats import frame_bits
+from ecusim import params, roles
+from ecusim.faults import FaultPlan, describe
 from ecusim.proc import Stop, die_with_parent, set_process_name, stop_on_signals
-from ecusim.scenario import BusConfig, Scenario
+from ecusim.scenario import Scenario
+from ecusim.shell import EXIT_ERROR, Control
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +49,7 @@ _CTX = mp.get_context("fork")
 
 def _child(name: str, target, conn: Connection) -> None:
     """Entry point of a forked node: die with the supervisor, end on SIGTERM, report through conn
-    (and take control messages from it: :class:`ecusim.nodes.Control`)."""
+    (and take control messages from it: :class:`ecusim.shell.Control`)."""
     die_with_parent()
     set_process_name(f"ecu-sim-{name}")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
@@ -53,17 +60,14 @@ def _child(name: str, target, conn: Connection) -> None:
         except (BrokenPipeError, OSError):
             pass
 
-    status = nodes.EXIT_ERROR
+    status = EXIT_ERROR
     try:
         with stop_on_signals(signal.SIGTERM):
-            status = target(report=report, **({"control": nodes.Control(conn)} if _takes_control(target) else {}))
+            status = target(report=report, **({"control": Control(conn)} if _takes_control(target) else {}))
     except Stop:
         status = 128 + signal.SIGTERM
     except Exception as exc:  # a node that crashes reports one line, then exits non-zero
-        from bus.factory import BusLost, BusUnavailable
-        from bus.hub import HubError
-
-        if isinstance(exc, (HubError, BusUnavailable, BusLost)):  # the environment, not a bug
+        if isinstance(exc, BusError):  # the environment, not a bug
             report("crash", error=str(exc))
         else:
             log.exception("node %s crashed", name)
@@ -76,8 +80,6 @@ def _child(name: str, target, conn: Connection) -> None:
 
 
 def _takes_control(target) -> bool:
-    import inspect
-
     return "control" in inspect.signature(target).parameters
 
 
@@ -101,8 +103,8 @@ class Node:
             pass
 
 
-class RunFailed(Exception):
-    pass
+class RunFailed(RunError):
+    """The run could not start or a node failed: the reason is one line."""
 
 
 class Supervisor:
@@ -114,9 +116,7 @@ class Supervisor:
         self.nodes: dict[str, Node] = {}
         self.retired: list[Node] = []  # processes a fault ended and replaced (ecu_restart)
         self.events: list[dict] = []
-        self.bus_cfg: BusConfig = sc.bus
-        from ecusim.faults import FaultPlan
-
+        self.bus_cfg: BusSpec = params.bus_spec(sc)
         self.plan = FaultPlan(sc)
         self.injected: list[tuple[dict, int]] = []  # (fault, step) added while running
         self.paused_at: int | None = None
@@ -227,17 +227,13 @@ class Supervisor:
     def _start_bus(self) -> None:
         """The hub as the first forked node (no thread in this process before the forks)."""
         if self.sc.bus.interface != "hub":
-            from bus.factory import open_bus
-
-            open_bus(self.sc.bus, timeout=3.0).shutdown()  # a bus that is not there: one clear line
+            open_bus(self.bus_cfg, timeout=3.0).shutdown()  # a bus that is not there: one clear line
             return
-        from bus.hub import check_host
-
         host = self.sc.bus.options.get("host", "127.0.0.1")
         check_host(host, allow_remote=False)
-        hub = self._spawn("hub", nodes.run_hub, host, int(self.sc.bus.options.get("port", 29536)))
+        hub = self._spawn("hub", roles.run_hub, host, int(self.sc.bus.options.get("port", 29536)))
         self._wait_ready(["hub"])
-        self.bus_cfg = nodes.bus_config(self.sc, port=hub.last["port"])
+        self.bus_cfg = params.bus_spec(self.sc, port=hub.last["port"])
         self.events.append({"t_wall": self._wall(), "event": "bus_start", "port": hub.last["port"],
                             "pid": hub.proc.pid})
 
@@ -270,19 +266,23 @@ class Supervisor:
         sc = self.sc
         self._t0 = time.monotonic()
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.display = _Display(sc, nodes.bitrate(self.codec)) if live else None
+        self.display = None
+        if live:
+            from ecusim.display import Display  # rich: an optional heavy import, only for the live view
+
+            self.display = Display(sc, roles.bitrate(self.codec))
         self._stop_signals = stop_on_signals(signal.SIGTERM)
         self._stop_signals.__enter__()
         try:
             self._start_bus()
             codec, cfg = self.codec, self.bus_cfg
-            self._spawn("recorder", nodes.run_recorder, sc, cfg, codec, self.folder / "bus.log")
+            self._spawn("recorder", roles.run_recorder, sc, cfg, codec, self.folder / "bus.log")
             self._wait_ready(["recorder"])
-            self._spawn("channel", nodes.run_channel, sc, cfg, codec)
+            self._spawn("channel", roles.run_channel, sc, cfg, codec)
             for i in range(1, sc.platoon.followers + 1):
-                self._spawn(f"ecu{i}", nodes.run_ecu, sc, i, cfg, codec)
+                self._spawn(f"ecu{i}", roles.run_ecu, sc, i, cfg, codec)
             self._wait_ready(list(self.nodes))
-            self.plant = self._spawn("plant", nodes.run_plant, sc, cfg, codec, self.folder,
+            self.plant = self._spawn("plant", roles.run_plant, sc, cfg, codec, self.folder,
                                      step_timeout=self.step_timeout_s, figures=self.figures,
                                      pauses=(0,) if hold else ())
             if self.display:
@@ -300,10 +300,7 @@ class Supervisor:
         elif isinstance(exc, Stop):
             self.status, self.reason = 143, "terminated (SIGTERM)"
         else:
-            from bus.factory import BusUnavailable
-            from bus.hub import HubError
-
-            if not isinstance(exc, (BusUnavailable, HubError)):
+            if not isinstance(exc, BusError):
                 self.status, self.reason = 1, f"{type(exc).__name__}: {exc}"
                 self.finish()
                 raise exc
@@ -411,7 +408,6 @@ class Supervisor:
                 self._process_faults(k)
 
     def _process_faults(self, k: int) -> None:
-        from bus.protocol import PROCESS_KINDS
 
         for a, phase in self.plan.edges(k):
             if a.kind not in PROCESS_KINDS or (a.index, phase) in self.done_edges:
@@ -429,7 +425,7 @@ class Supervisor:
             elif a.kind == "ecu_restart":  # end of the downtime: a new process
                 name = f"ecu{f.vehicle}"
                 sc = self.sc
-                node = self._spawn(name, nodes.run_ecu, sc, f.vehicle, self.bus_cfg, self.codec,
+                node = self._spawn(name, roles.run_ecu, sc, f.vehicle, self.bus_cfg, self.codec,
                                    injected=list(self.injected))
                 self._wait_ready([name])
                 self.events.append({**ev, "event": "process_restart", "node": name, "pid": node.proc.pid})
@@ -454,7 +450,7 @@ class Supervisor:
             elif a.kind == "babbling_node":
                 if phase == "start":
                     rate = f.rate_hz or self._bus_capacity()
-                    node = self._spawn("babbler", nodes.run_babbler, self.bus_cfg, f.frame_id, rate)
+                    node = self._spawn("babbler", roles.run_babbler, self.bus_cfg, f.frame_id, rate)
                     self._wait_ready(["babbler"])
                     self.events.append({**ev, "event": "babbler_start", "node": "babbler", "frame_id": f.frame_id,
                                         "rate_hz": rate, "pid": node.proc.pid})
@@ -468,9 +464,8 @@ class Supervisor:
 
     def _bus_capacity(self) -> float:
         """8-byte standard frames per second the DBC's bitrate carries (worst-case stuffing)."""
-        from bus.stats import frame_bits
 
-        return nodes.bitrate(self.codec) / frame_bits(8, False)
+        return roles.bitrate(self.codec) / frame_bits(8, False)
 
     def _signal(self, node: Node, sig: int) -> None:
         try:
@@ -502,7 +497,6 @@ class Supervisor:
             summary["run"]["replaced_processes"] = [{"node": n.name, "pid": n.proc.pid, "exitcode": n.exitcode}
                                                     for n in self.retired]
         if self.plan:
-            from ecusim.faults import describe
 
             summary["faults"] = describe(self.plan)
         hub = self.nodes.get("hub")
@@ -514,63 +508,6 @@ class Supervisor:
         if log_path.is_file():
             lockstep = self.sc.timing.mode == "lockstep"
             sim = summary.get("sim_time_s") if lockstep else None
-            summary["bus"] = nodes.bus_summary(log_path, self.codec, sim)
+            summary["bus"] = roles.bus_summary(log_path, self.codec, sim)
         path.write_text(json.dumps(summary, indent=2) + "\n")
         self.summary = summary
-
-
-class _Display:
-    """Live progress with rich: step, simulated time, real-time factor, each vehicle's mode."""
-
-    COLORS = {Mode.CACC1: "green", Mode.CACC2: "cyan", Mode.CACC3: "yellow", Mode.ACC: "red"}
-
-    def __init__(self, sc: Scenario, bitrate: int) -> None:
-        from rich.console import Console
-        from rich.live import Live
-
-        self.sc = sc
-        self.bitrate = bitrate
-        self.load: float | None = None
-        self.frames = 0
-        self._last: dict = {}
-        self.console = Console(stderr=True)
-        self.live = Live(self._render({}), console=self.console, refresh_per_second=8, transient=False)
-
-    def _render(self, p: dict):
-        from rich.table import Table
-        from rich.text import Text
-
-        from ecusim.twin import MODE_NAMES
-
-        t = Table.grid(padding=(0, 2))
-        step, steps = p.get("step", 0), p.get("steps", 0)
-        wall = p.get("wall", 0.0)
-        rtf = (p.get("t", 0.0) / wall) if wall else 0.0
-        load = "bus load   -" if self.load is None else f"bus load {self.load:5.1f} %"
-        t.add_row(Text(f"{self.sc.name}", style="bold"),
-                  f"step {step}/{steps}", f"t = {p.get('t', 0.0):7.1f} s", f"{rtf:6.1f}x real time",
-                  f"{self.frames} frames", Text(load, style="red" if (self.load or 0) > 80 else ""))
-        modes = Text("modes ")
-        for i, m in enumerate(p.get("modes", []), start=1):
-            mode = Mode(m) if m in (0, 1, 2, 3) else None
-            name = MODE_NAMES.get(m, "?") if mode is None else mode.name
-            modes.append(f"{i}:{name} ", style=self.COLORS.get(mode, "bold magenta" if name == "FAULT" else "white"))
-        t.add_row(modes)
-        return t
-
-    def start(self) -> None:
-        self.live.start()
-
-    def update(self, p: dict) -> None:
-        self._last = p
-        self.live.update(self._render(p))
-
-    def bus(self, b: dict) -> None:
-        """The recorder's count: bus load over simulated time (the traffic of step 0..k at 100 ms)."""
-        self.frames = b["frames"]
-        sim = (b["step"] + 1) * self.sc.dt
-        self.load = 100.0 * b["bits"] / (sim * self.bitrate) if sim > 0 else None
-        self.live.update(self._render(self._last))
-
-    def stop(self) -> None:
-        self.live.stop()

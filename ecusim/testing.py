@@ -29,10 +29,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
+
+import can
 
 from bus.codec import Codec
+from bus.errors import CodecError
+from bus.protocol import MODE_NAMES
+from ecusim import params
+from ecusim.faults import describe
+from ecusim.metrics import summary, write_run
+from ecusim.result import RunResult
 from ecusim.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
-from ecusim.twin import MODE_NAMES, RunResult
+from ecusim.supervisor import Supervisor
+from ecusim.twin import Twin
 
 _CODES = {name: code for code, name in MODE_NAMES.items()}
 
@@ -46,8 +56,6 @@ def scenario(source: str | Path | Scenario | dict, base_dir: str | Path = ".", *
         data, base = dict(source), Path(base_dir)
     else:
         path = Path(source)
-        import yaml
-
         data, base = yaml.safe_load(path.read_text()), path.parent
         load_scenario(path)  # one clear line if the file itself is broken
     for key, value in overrides.items():
@@ -161,10 +169,6 @@ class Outcome:
         and real-time runs only."""
         if self.folder is None or not (self.folder / "bus.log").is_file():
             raise ValueError("no bus.log: frames are recorded only in runs over the bus (engine lockstep)")
-        import can
-
-        from bus.codec import CodecError, UnknownMessage
-
         codec = Codec.load(self.scenario.dbc)
         want = None
         if name is not None:
@@ -178,7 +182,7 @@ class Outcome:
             try:
                 d = codec.decode(msg)
                 out.append(Frame(msg.timestamp, msg.arbitration_id, d.name, d.signals, d.e2e_ok, bytes(msg.data)))
-            except (UnknownMessage, CodecError):
+            except CodecError:
                 out.append(Frame(msg.timestamp, msg.arbitration_id, None, {}, None, bytes(msg.data)))
         return out
 
@@ -203,19 +207,16 @@ class Run:
         self.outcome: Outcome | None = None
         self._closed = False
         if engine == "twin":
-            from ecusim.twin import Twin
-
             self._twin = Twin(sc, self.codec)
             self.steps = self._twin.steps
         else:
-            from ecusim import build
-            from ecusim.nodes import bus_config
-            from ecusim.supervisor import Supervisor
-
             if folder is None:
                 raise ValueError("a lockstep run needs a folder for its run files")
-            self.steps = build.start(sc).steps
-            sc_bus = sc.model_copy(update={"bus": bus_config(sc, port=0)}) if sc.bus.interface == "hub" else sc
+            self.steps = params.start(sc).steps
+            sc_bus = sc
+            if sc.bus.interface == "hub":  # any free port: tests run side by side
+                sc_bus = sc.model_copy(update={"bus": sc.bus.model_copy(update={"options": {**sc.bus.options,
+                                                                                           "port": 0}})})
             self._sup = Supervisor(sc_bus, self.codec, folder, figures=False, timeout_s=timeout_s)
             try:
                 self._sup.start(hold=True)
@@ -265,13 +266,9 @@ class Run:
         if self.outcome is not None:
             return self.outcome
         if self.engine == "twin":
-            from ecusim.metrics import summary, write_run
-
             if not early:
                 self._twin.step_to(self._twin.steps)
             r = self._twin.result()
-            from ecusim.faults import describe
-
             extra = {"engine": "twin", "faults": describe(self._twin.plan)}
             s = write_run(r, self.folder, extra) if self.folder is not None else {**summary(r), **extra}
             self.outcome = Outcome.from_result(r, s, self.folder)

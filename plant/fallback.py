@@ -17,6 +17,7 @@ plant sends in ``PLANT_CmdMonitor``.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from bus.protocol import MONITOR_DECEL as DECEL
 from bus.protocol import MONITOR_HOLD as HOLD
@@ -24,13 +25,22 @@ from bus.protocol import MONITOR_OK as OK
 from ecu.logic import ramp
 
 
+@dataclass(frozen=True)
+class MonitorParams:
+    """Hold a missing command for ``hold_s``, then ramp at ``jerk`` to ``-decel`` (m/s^2, positive)."""
+
+    hold_s: float = 0.3
+    decel: float = 2.0
+    jerk: float = 2.5
+
+
 class CommandMonitor:
-    def __init__(self, followers: int, T: float, hold_s: float, decel: float, jerk: float) -> None:
+    def __init__(self, followers: int, T: float, params: MonitorParams = MonitorParams()) -> None:
         self.n = followers
         self.T = T
-        self.hold_steps = int(round(hold_s / T))
-        self.decel = decel
-        self.du = jerk * T
+        self.hold_steps = int(round(params.hold_s / T))
+        self.decel = params.decel
+        self.du = params.jerk * T
         self.applied = [0.0] * followers  # last applied acceleration per follower
         self.missing = [0] * followers  # consecutive steps without a valid command
         self.state = [OK] * followers

@@ -3,12 +3,14 @@
 Step k (DESIGN section 3): :meth:`PlantStepper.begin` gives the frames to send
 (per follower ``PLANT_Radar_i`` and ``PLANT_Ego_i`` of state k, the leader's
 ``V2V_BSM_0`` with u0(k), then ``SIM_Sync(k)``); :meth:`handle` takes every
-frame seen on the bus; once every ``ECU_AccelCmd_i(k)`` (valid E2E, counter
-k mod 16) and ``CHAN_Done(k)`` are in, :meth:`finish` integrates state k -> k+1
-and records the step.  The recorded arrays are the same as the twin's, so the
-run folder is written by the same code.
+frame seen on the bus and hands its decoded values to the ``take_*`` rules; once
+every ``ECU_AccelCmd_i(k)`` (valid E2E, counter k mod 16) and ``CHAN_Done(k)`` are
+in, :meth:`finish` integrates state k -> k+1 and records the step in a
+:class:`plant.record.StepRecord`.  The twin calls the same ``take_*`` rules and
+:meth:`finish`, so acceptance, rejection, status recording and the fallback exist
+only here.
 
-Faults: the plant holds the run's :class:`ecusim.faults.FaultPlan`.  It announces
+Faults: the plant asks the run's fault plan (:class:`PlantFaults`).  It announces
 every fault edge with a ``SIM_Fault`` frame before the step's sensor frames,
 applies the sensor and frame faults to what it sends, does not wait (lockstep)
 for the frames of an ECU or channel the plan says is silent, and runs the
@@ -19,34 +21,80 @@ in ``PLANT_CmdMonitor``.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
 
 import can
-import numpy as np
 
 from bus import loss
 from bus.codec import Codec
-from ecu.node import END_OF_RUN
-from ecusim import build
-from ecusim.faults import FaultPlan, fault_events, sim_fault_values
-from ecusim.scenario import Scenario
-from ecusim.twin import LEADER_MODE, NO_STATUS, RunResult, command_monitor, flag_events, mode_switch_events
+from bus.protocol import COUNTER_MODULO, END_OF_RUN, LEADER_MODE, NO_STATUS, STEP_LOW_MASK
+from bus.timing import Lockstep, Timing
 from plant.core import PlantCore
-from plant.fallback import OK
+from plant.fallback import OK, CommandMonitor, MonitorParams
+from plant.record import Recording, StepRecord
 
 log = logging.getLogger(__name__)
 
 
+class PlantFaults(Protocol):
+    """What the plant asks the run's fault plan."""
+
+    def __bool__(self) -> bool: ...
+
+    def announcements(self, k: int) -> list[dict]:
+        """SIM_Fault signal values of the fault edges at step k, ends first."""
+        ...
+
+    def edge_events(self, k: int) -> list[dict]:
+        """``fault_start`` / ``fault_end`` events of step k."""
+        ...
+
+    def radar(self, i: int, k: int, gap: float, rate: float) -> tuple[float, float, int]:
+        """Follower i's radar at step k after the sensor faults: (range, range rate, valid)."""
+        ...
+
+    def tx(self, message: str, k: int, frame: can.Message) -> can.Message | None:
+        """The frame as it goes on the bus at step k: None (dropped), corrupted or unchanged."""
+        ...
+
+    def ecu_silent(self, i: int, k: int) -> bool:
+        """ECU i sends nothing at step k (crashed, hung, restarting, off the bus)."""
+        ...
+
+    def channel_off(self, k: int) -> bool:
+        """The channel emulator is off the bus at step k."""
+        ...
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """The plant's configuration (built from a scenario by :mod:`ecusim.params`)."""
+
+    x0: tuple[float, ...]  # initial front-bumper positions, leader first
+    v0: tuple[float, ...]
+    leader_u: Sequence[float]  # u0(k) of the leader replay, at least ``steps`` values
+    T: float
+    vehicle_length: float
+    steps: int
+    monitor: MonitorParams = MonitorParams()
+
+    @property
+    def followers(self) -> int:
+        return len(self.x0) - 1
+
+
 class PlantStepper:
-    def __init__(self, codec: Codec, sc: Scenario, plan: FaultPlan | None = None, pauses=()) -> None:
-        st = build.start(sc)
-        self.sc, self.codec = sc, codec
-        self.plan = plan if plan is not None else FaultPlan(sc)
-        #: lockstep: steps before which the plant waits for the supervisor (process faults, a test's stops)
-        self.pauses = set(pauses) | self.plan.process_edges()
-        self.monitor = command_monitor(sc)
-        self.n = n = sc.platoon.followers
-        self.steps = st.steps
-        self.core = PlantCore(st.x0, st.v0, st.profile.commands(), sc.dt, sc.platoon.vehicle_length)
+    def __init__(self, codec: Codec, params: PlantParams, plan: PlantFaults | None = None,
+                 timing: Timing = Lockstep()) -> None:
+        self.codec, self.params, self.timing = codec, params, timing
+        self.plan = plan
+        self.T = T = params.T
+        self.n = n = params.followers
+        self.steps = params.steps
+        self.monitor = CommandMonitor(n, T, params.monitor)
+        self.core = PlantCore(params.x0, params.v0, params.leader_u, T, params.vehicle_length)
         msg = codec.message
         self.id_cmd = {msg(f"ECU_AccelCmd_{i}").frame_id: i for i in range(1, n + 1)}
         self.id_status = {msg(f"ECU_Status_{i}").frame_id: i for i in range(1, n + 1)}
@@ -60,17 +108,8 @@ class PlantStepper:
         self.crc_rejects = [0] * n  # per follower, this step
         self.late_cmds = 0  # real time: commands that arrived after their step closed
         self.misses = 0  # real time: (step, vehicle) commands missing at the deadline
-        self.events: list[dict] = []
-        self.realtime = sc.timing.mode == "realtime"
-        K = self.steps
-        self.X = np.empty((K, n + 1))
-        self.V = np.empty((K, n + 1))
-        self.A = np.empty((K, n + 1))
-        self.M = np.full((K, n + 1), LEADER_MODE, dtype=np.int8)
-        self.AL = np.zeros((K, n + 1), dtype=np.int8)
-        self.BE = np.zeros((K, n + 1), dtype=np.int8)
-        self.D = np.zeros((K, len(self.links)), dtype=bool)
-        self.F = np.zeros((K, n + 1), dtype=np.int8)
+        self.record = StepRecord(self.steps, n, self.links, T)
+        self.events = self.record.events
         self.monitor_frames: list[can.Message] = []
         self._reset_step()
 
@@ -78,15 +117,14 @@ class PlantStepper:
     def k(self) -> int:
         return self.core.k
 
-    def add_fault(self, fault, now: int) -> None:
-        """A fault injected while paused before step ``now``."""
-        self.plan.add(fault, now)
-        self.pauses |= self.plan.process_edges()
-        self._reset_step()  # the open step's expectations may change
-
     @property
     def done(self) -> bool:
         return self.core.k >= self.steps
+
+    def step_changed(self) -> None:
+        """The plan changed (a fault injected while paused before this step): what the open step
+        waits for may change."""
+        self._reset_step()
 
     def _reset_step(self) -> None:
         self.u: list[float | None] = [None] * self.n
@@ -97,68 +135,94 @@ class PlantStepper:
         self.expect_status = self.n if not plan else sum(not plan.ecu_silent(i, k) for i in range(1, self.n + 1))
         self.expect_chan = not (plan and plan.channel_off(k))
 
+    # ---- step k's frames ------------------------------------------------------------------
+
+    def readings(self) -> tuple[list[tuple[float, float, int]], float]:
+        """Step k's radar of every follower after the sensor faults, and the leader's u0(k)."""
+        k, c, plan = self.core.k, self.core, self.plan
+        radars = c.radars()
+        if plan:
+            radars = [plan.radar(i, k, gap, rate) for i, (gap, rate) in enumerate(radars, start=1)]
+            return radars, c.leader_command()
+        return [(gap, rate, 1) for gap, rate in radars], c.leader_command()
+
+    def applied_before(self, i: int) -> float:
+        """The acceleration applied to follower i over step k-1 (PLANT_Ego_i.Accel)."""
+        k = self.core.k
+        return float(self.record.A[k - 1, i]) if k else 0.0
+
     def begin(self) -> list[can.Message]:
         """Frames that open step k."""
         k, c, enc, plan = self.core.k, self.core, self.codec.encode, self.plan
         frames, self.monitor_frames = self.monitor_frames, []
         if plan:
-            frames += [enc("SIM_Fault", sim_fault_values(a, phase, k)) for a, phase in plan.edges(k)]
-            self.events.extend(fault_events(plan, k))
+            frames += [enc("SIM_Fault", values) for values in plan.announcements(k)]
+            self.events.extend(plan.edge_events(k))
+        radars, u0 = self.readings()
         out = []
-        for i in range(1, self.n + 1):
-            gap, rate = c.radar(i)
-            valid = 1
-            if plan:
-                gap, rate, valid = plan.radar(i, k, gap, rate)
+        for i, (gap, rate, valid) in enumerate(radars, start=1):
             out.append((f"PLANT_Radar_{i}", enc(f"PLANT_Radar_{i}", {"Range": gap, "RangeRate": rate, "Valid": valid})))
             out.append((f"PLANT_Ego_{i}", enc(f"PLANT_Ego_{i}", {"Position": c.x[i], "Speed": c.v[i],
-                                                                 "Accel": self.A[k - 1, i] if k else 0.0})))
-        out.append(("V2V_BSM_0", enc("V2V_BSM_0", {"Position": c.x[0], "Accel": c.leader_command()}, counter=k)))
-        frames += [f for f in (plan.tx(name, k, f) for name, f in out) if f is not None] if plan else [f for _, f in out]
+                                                                 "Accel": self.applied_before(i)})))
+        out.append(("V2V_BSM_0", enc("V2V_BSM_0", {"Position": c.x[0], "Accel": u0}, counter=k)))
+        if plan:
+            frames += [f for f in (plan.tx(name, k, f) for name, f in out) if f is not None]
+        else:
+            frames += [f for _, f in out]
         frames.append(enc("SIM_Sync", {"Step": k}))
         return frames
 
     def end_frame(self) -> can.Message:
         return self.codec.encode("SIM_Sync", {"Step": END_OF_RUN})
 
+    # ---- what comes back: frames, then the rules on their values ----------------------------
+
     def handle(self, frame: can.Message) -> None:
         fid = frame.arbitration_id
         if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
             return
-        k = self.core.k
         if fid in self.id_cmd:
             d = self.codec.decode(frame)
-            i = self.id_cmd[fid]
-            if d.e2e_ok and d.counter == k % 16:
-                self.u[i - 1] = d.signals["AccelCmd"]
-            elif d.e2e_ok:
-                if self.realtime and d.counter == (k - 1) % 16:
-                    self.late_cmds += 1  # answered the previous step after its deadline
-                else:
-                    self.stale_cmds += 1
-            else:
-                self.rejected_cmds += 1
-                self.crc_rejects[i - 1] += 1
-                self.events.append({"t": round(k * self.sc.dt, 6), "step": k, "event": "crc_reject", "vehicle": i,
-                                    "message": d.name})
-                log.info("step %d: %s failed its E2E check", k, d.name)
+            self.take_command(self.id_cmd[fid], d.signals["AccelCmd"], bool(d.e2e_ok), d.counter)
         elif fid in self.id_status:
-            s = self.codec.decode(frame).signals
-            i = self.id_status[fid]
-            if s["Step"] == k & 0xFFFF and self.M[k, i] == LEADER_MODE and not (self.plan and self.plan.ecu_silent(i, k)):
-                self.M[k, i] = s["Mode"]
-                self.AL[k, i] = s["Alpha"]
-                self.BE[k, i] = s["Beta"]
-                self.F[k, i] = s["RadarHold"] | s["EgoHold"] << 1 | s["Transfer"] << 2
-                self.status_seen += 1
-                if s["RejectedFrames"]:  # V2V frames the ECU rejected (E2E or freshness)
-                    self.events.append({"t": round(k * self.sc.dt, 6), "step": k, "event": "v2v_rejected",
-                                        "vehicle": i, "frames": int(s["RejectedFrames"])})
+            self.take_status(self.id_status[fid], self.codec.decode(frame).signals)
         elif fid in self.id_rx:
-            self.D[k, self.id_rx[fid]] = True
+            self.record.D[self.core.k, self.id_rx[fid]] = True
         elif fid == self.id_done:
-            if self.codec.decode(frame).signals["Step"] == k:
+            if self.codec.decode(frame).signals["Step"] == self.core.k:
                 self.chan_done = True
+
+    def take_command(self, i: int, value: float, e2e_ok: bool, counter: int | None) -> None:
+        """ECU_AccelCmd_i: applied if its E2E check passes and it is step k's (counter k mod 16)."""
+        k = self.core.k
+        if e2e_ok and counter == k % COUNTER_MODULO:
+            self.u[i - 1] = value
+        elif e2e_ok:
+            if counter is not None and self.timing.late_command(counter, k):
+                self.late_cmds += 1  # answered the previous step after its deadline
+            else:
+                self.stale_cmds += 1
+        else:
+            self.rejected_cmds += 1
+            self.crc_rejects[i - 1] += 1
+            name = f"ECU_AccelCmd_{i}"
+            self.events.append({"t": round(k * self.T, 6), "step": k, "event": "crc_reject", "vehicle": i,
+                                "message": name})
+            log.info("step %d: %s failed its E2E check", k, name)
+
+    def take_status(self, i: int, s: dict) -> None:
+        """ECU_Status_i of step k (the first one counts; none from an ECU the plan says is silent)."""
+        k, rec = self.core.k, self.record
+        if s["Step"] == k & STEP_LOW_MASK and rec.M[k, i] == LEADER_MODE and not (
+                self.plan and self.plan.ecu_silent(i, k)):
+            rec.M[k, i] = s["Mode"]
+            rec.AL[k, i] = s["Alpha"]
+            rec.BE[k, i] = s["Beta"]
+            rec.F[k, i] = s["RadarHold"] | s["EgoHold"] << 1 | s["Transfer"] << 2
+            self.status_seen += 1
+            if s["RejectedFrames"]:  # V2V frames the ECU rejected (E2E or freshness)
+                self.events.append({"t": round(k * self.T, 6), "step": k, "event": "v2v_rejected",
+                                    "vehicle": i, "frames": int(s["RejectedFrames"])})
 
     @property
     def complete(self) -> bool:
@@ -182,44 +246,42 @@ class PlantStepper:
         missing from an ECU the plan says is silent is recorded as NO_STATUS; in real time a
         status that missed the deadline keeps the mode of the last one.
         """
-        k, c, plan, T = self.core.k, self.core, self.plan, self.sc.dt
-        self.X[k] = c.x
-        self.V[k] = c.v
-        if self.realtime:
+        k, c, plan, T, rec = self.core.k, self.core, self.plan, self.T, self.record
+        rec.X[k] = c.x
+        rec.V[k] = c.v
+        if self.timing.realtime:
             for i, ui in enumerate(self.u, start=1):
                 if ui is None and not (plan and plan.ecu_silent(i, k)):
                     self.misses += 1
                     self.events.append({"t": round(k * T, 6), "step": k, "event": "deadline_miss",
                                         "vehicle": i, "held_u": self.monitor.applied[i - 1]})
         if self.status_seen < self.n:
+            M, AL, BE = rec.M, rec.AL, rec.BE
             for i in range(1, self.n + 1):
-                if self.M[k, i] != LEADER_MODE:
+                if M[k, i] != LEADER_MODE:
                     continue
                 if plan and plan.ecu_silent(i, k):
-                    self.M[k, i] = NO_STATUS
+                    M[k, i] = NO_STATUS
                 elif k > 0:
-                    self.M[k, i], self.AL[k, i], self.BE[k, i] = self.M[k - 1, i], self.AL[k - 1, i], self.BE[k - 1, i]
+                    M[k, i], AL[k, i], BE[k, i] = M[k - 1, i], AL[k - 1, i], BE[k - 1, i]
         applied, ev = self.monitor.apply(k, self.u, c.v[1:])
-        self.events.extend(ev)
+        if ev:
+            self.events.extend(ev)
         mon = self.monitor
-        for j in range(self.n):
-            if mon.state[j] != OK or self.crc_rejects[j] or any(e["vehicle"] == j + 1 for e in ev):
-                self.monitor_frames.append(self.codec.encode("PLANT_CmdMonitor", {
-                    "Vehicle": j + 1, "State": mon.state[j], "MissingSteps": min(mon.missing[j], 255),
-                    "RejectedCmds": min(self.crc_rejects[j], 255), "Applied": applied[j], "Step": k & 0xFFFF}))
-                self.crc_rejects[j] = 0
-        self.A[k, 0] = c.leader_command()
-        self.A[k, 1:] = applied
+        if ev or any(self.crc_rejects) or OK != max(mon.state):
+            for j in range(self.n):
+                if mon.state[j] != OK or self.crc_rejects[j] or any(e["vehicle"] == j + 1 for e in ev):
+                    self.monitor_frames.append(self.codec.encode("PLANT_CmdMonitor", {
+                        "Vehicle": j + 1, "State": mon.state[j], "MissingSteps": min(mon.missing[j], 255),
+                        "RejectedCmds": min(self.crc_rejects[j], 255), "Applied": applied[j],
+                        "Step": k & STEP_LOW_MASK}))
+                    self.crc_rejects[j] = 0
+        rec.A[k, 0] = c.leader_command()
+        rec.A[k, 1:] = applied
         c.advance(applied)
         self._reset_step()
 
-    def result(self, wall_time_s: float = 0.0, events: list[dict] | None = None) -> RunResult:
-        K = self.core.k  # steps actually run
-        M, F = self.M[:K], self.F[:K]
-        ev = mode_switch_events(M, self.sc.dt) + flag_events(F, self.sc.dt) + self.events + list(events or [])
-        ev.sort(key=lambda e: e["step"])
-        return RunResult(scenario=self.sc, t=np.arange(K) * self.sc.dt, x=self.X[:K], v=self.V[:K],
-                         a=self.A[:K], mode=M, alpha=self.AL[:K], beta=self.BE[:K], links=list(self.links),
-                         delivered=self.D[:K], events=ev, wall_time_s=wall_time_s, flags=F,
-                         counters={"crc_rejected_commands": self.rejected_cmds, "stale_commands": self.stale_cmds})
-
+    def recording(self, wall_time_s: float = 0.0, events: list[dict] | None = None) -> Recording:
+        """What ran so far (also when a run ends early)."""
+        return self.record.recording(self.core.k, wall_time_s, events,
+                                     {"crc_rejected_commands": self.rejected_cmds, "stale_commands": self.stale_cmds})

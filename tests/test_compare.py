@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from ecusim import build
+from ecusim import params
 from ecusim.compare import find_pairs, mean_ci, paired, t_quantile
 from ecusim.scenario import ScenarioError, load_scenario, parse_scenario
 from plant.leader import LeaderProfile
@@ -123,11 +123,11 @@ def test_lead_in_starts_at_25_is_smooth_and_joins_the_data_exactly():
 
 def test_25mps_scenario_starts_the_platoon_at_equilibrium():
     sc = load_scenario(ROOT / "scenarios" / "ngsim-25mps.yaml")
-    st = build.start(sc)
+    st = params.start(sc)
     assert st.steps == 2600 and st.v0 == [25.0] * 10
     assert np.allclose(np.diff(st.x0), -30.0)  # h_d 25 + L = 30 m
     # the default scenario is unchanged: 11.63 m/s, 16.63 m, 2400 steps
-    st0 = build.start(load_scenario(ROOT / "scenarios" / "ngsim.yaml"))
+    st0 = params.start(load_scenario(ROOT / "scenarios" / "ngsim.yaml"))
     assert st0.steps == 2400 and st0.v0 == [11.63] * 10 and st0.profile.lead_in_steps == 0
 
 

@@ -16,7 +16,7 @@ import pytest
 
 from ecu.controller import Controller, ControllerParams, Mode
 from ecu.logic import EGO_HOLD, FAULT, RADAR_HOLD, TRANSFER, EcuLogic, FailSafeParams, ramp
-from plant.fallback import DECEL, HOLD, OK, CommandMonitor
+from plant.fallback import DECEL, HOLD, OK, CommandMonitor, MonitorParams
 
 P = ControllerParams()
 FS = FailSafeParams(sensor_timeout_s=0.5, decel=2.0, max_jerk=2.5)
@@ -326,7 +326,7 @@ def test_restarted_ecu_ramps_from_applied():
 
 def test_monitor_hold_then_ramp_then_restore():
     # hold_s = 0.3 -> 3 steps of hold; jerk 2.5 -> 0.25 per step toward -2.0
-    mon = CommandMonitor(1, T, hold_s=0.3, decel=2.0, jerk=2.5)
+    mon = CommandMonitor(1, T, MonitorParams(hold_s=0.3, decel=2.0, jerk=2.5))
     out, ev = mon.apply(0, [0.4], [20.0])
     assert out == [0.4] and ev == [] and mon.state == [OK]
     for k in (1, 2, 3):
@@ -361,7 +361,7 @@ def test_monitor_hold_then_ramp_then_restore():
 
 def test_monitor_standstill_clamp():
     # v = 0.05 m/s: the deceleration is limited to v/T = 0.5 m/s^2 (speed reaches exactly 0)
-    mon = CommandMonitor(1, T, 0.3, 2.0, 2.5)
+    mon = CommandMonitor(1, T, MonitorParams(0.3, 2.0, 2.5))
     mon.apply(0, [0.4], [0.05])
     for k in (1, 2, 3):
         assert mon.apply(k, [None], [0.05])[0] == [0.4]
@@ -375,7 +375,7 @@ def test_monitor_standstill_clamp():
 
 
 def test_monitor_no_hold_time_brakes_at_once():
-    mon = CommandMonitor(1, T, hold_s=0.0, decel=2.0, jerk=2.5)
+    mon = CommandMonitor(1, T, MonitorParams(hold_s=0.0, decel=2.0, jerk=2.5))
     mon.apply(0, [1.0], [20.0])
     out, ev = mon.apply(1, [None], [20.0])
     assert out == [pytest.approx(0.75)]
@@ -384,7 +384,7 @@ def test_monitor_no_hold_time_brakes_at_once():
 
 
 def test_monitor_restore_during_hold_and_followers_independent():
-    mon = CommandMonitor(2, T, 0.3, 2.0, 2.5)
+    mon = CommandMonitor(2, T, MonitorParams(0.3, 2.0, 2.5))
     out, ev = mon.apply(0, [0.2, -0.3], [10.0, 10.0])
     assert out == [0.2, -0.3] and ev == []
     out, ev = mon.apply(1, [None, -0.1], [10.0, 10.0])

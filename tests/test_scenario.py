@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from ecu.controller import Mode
+from ecusim import params
 from ecusim.scenario import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -20,7 +21,7 @@ def test_ngsim_scenarios_load():
     assert dift.controller.policy == "dift" and fift.controller.policy == "fift"
     for sc in (dift, fift):
         assert sc.platoon.followers == 9 and sc.dt == 0.1 and sc.duration == 240.0
-        p = sc.controller_params()
+        p = params.controller_params(sc)
         assert p.w == {Mode.CACC1: 0.8, Mode.CACC2: 0.8, Mode.CACC3: 0.9, Mode.ACC: 1.45}
         assert p.h_d == 1.0 and p.L == 5.0
         assert sc.leader.profile.is_file() and sc.dbc.is_file()

@@ -12,7 +12,8 @@ from bus.codec import Codec
 from ecu.controller import Mode
 from ecusim.metrics import TRAJECTORY_COLUMNS
 from ecusim.scenario import load_scenario, parse_scenario
-from ecusim.twin import LEADER_MODE, run_twin
+from bus.protocol import LEADER_MODE
+from ecusim.twin import run_twin
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "platoon.dbc"

@@ -1,0 +1,66 @@
+"""Timing of the step protocol as one strategy object (compare SimPy's ``Environment`` and
+``RealtimeEnvironment``): every node is given a :class:`Timing`, and asks it, instead of
+branching on the mode (DESIGN section 2, README "ecu-sim up").
+
+* :class:`Lockstep`: the plant sends step k, then waits for every answer; a V2V frame is
+  fresh when its alive counter is that of step k-1.
+* :class:`Realtime`: the plant sends ``SIM_Sync`` every ``period_s`` of wall clock and never
+  waits; a V2V frame is fresh when it is at most 1.5 periods old, of step k-1 or k-2, and not
+  a repeat; the channel decides a step half a period after its ``SIM_Sync`` at the latest; an
+  ECU that fell behind answers only the newest step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from bus.protocol import COUNTER_MODULO
+
+
+@dataclass(frozen=True)
+class Lockstep:
+    name = "lockstep"
+    realtime = False
+    #: the ECU answers every step (nothing queues up but after a hang, which ``resume`` handles)
+    newest_only = False
+    #: the channel decides a step when every expected BSM is in
+    channel_deadline_s: float | None = None
+
+    def v2v_fresh(self, counter: int | None, k: int, age_s: float, used: int | None) -> bool:
+        """A V2V frame received for step k is fresh: it carries step k-1's counter."""
+        return counter == (k - 1) % COUNTER_MODULO
+
+    def late_command(self, counter: int, k: int) -> bool:
+        """A valid command of an earlier step is stale, never late (the plant waited for it)."""
+        return False
+
+
+@dataclass(frozen=True)
+class Realtime:
+    """``period_s`` = T / speedup of wall clock per step."""
+
+    period_s: float
+    name = "realtime"
+    realtime = True
+    newest_only = True
+
+    @property
+    def max_age_s(self) -> float:
+        """How old (by bus stamp, before SIM_Sync) a V2V frame may be to count."""
+        return 1.5 * self.period_s
+
+    @property
+    def channel_deadline_s(self) -> float:
+        """A step still open this long after its SIM_Sync is decided with the BSMs that came."""
+        return 0.5 * self.period_s
+
+    def v2v_fresh(self, counter: int | None, k: int, age_s: float, used: int | None) -> bool:
+        return (age_s <= self.max_age_s and counter is not None and counter != used
+                and (k - 1 - counter) % COUNTER_MODULO <= 1)
+
+    def late_command(self, counter: int, k: int) -> bool:
+        """A valid command of step k-1 that came after its deadline."""
+        return counter == (k - 1) % COUNTER_MODULO
+
+
+Timing = Lockstep | Realtime

@@ -1,0 +1,115 @@
+"""How the plant steps the run: the lockstep and real-time drivers of the step clock.
+
+The scenario's :class:`bus.timing.Timing` picks one (:func:`driver`); the plant's process
+shell hands it the :class:`plant.node.PlantStepper` and the bus.
+
+* Lockstep: send step k's frames, wait for every command, status and CHAN_Done, integrate.
+  With a control pipe it pauses before the steps in ``pauses`` (process-fault edges, a test's
+  stops) and waits for the supervisor's ``go``.
+* Real time: send step k at t0 + k * period on the wall clock, never wait: at each tick the
+  previous step is closed with what arrived (missing commands are deadline misses).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import can
+
+from bus.errors import RunError
+from bus.timing import Realtime, Timing
+from ecusim.faults import FaultPlan
+from ecusim.shell import Control, Report, sender
+from plant.node import PlantStepper
+
+OnStep = Callable[[], None]
+
+
+class StepTimeout(RunError):
+    """A lockstep step did not get every answer in time."""
+
+
+class EndRequested(Exception):
+    """The supervisor (a test) ended the run at a pause."""
+
+
+class LockstepDriver:
+    def __init__(self, step_timeout: float, control: Control | None, plan: FaultPlan, pauses: set[int],
+                 report: Report) -> None:
+        self.step_timeout, self.control, self.plan, self.report = step_timeout, control, plan, report
+        #: steps before which the plant waits for the supervisor (process faults, a test's stops)
+        self.pauses = set(pauses) | plan.process_edges()
+        self.jitter: list[float] = []
+
+    def _pause(self, stepper: PlantStepper, control: Control) -> None:
+        """Wait at step k for the supervisor: faults to add, more pauses, then ``go`` (or ``end``)."""
+        k = stepper.k
+        self.report("pause", step=k)
+        while True:
+            msg = control.wait()
+            op = msg.get("op")
+            if op == "fault":
+                self.plan.add(msg["fault"], msg["now"])
+                self.pauses |= self.plan.process_edges()
+                stepper.step_changed()
+            elif op == "pause_at":
+                self.pauses.add(int(msg["step"]))
+            elif op == "go":
+                return
+            elif op == "end":
+                raise EndRequested(f"ended by the supervisor at step {k}")
+
+    def drive(self, stepper: PlantStepper, bus: can.BusABC, on_step: OnStep) -> None:
+        recv, send, handle, control = bus.recv, sender(bus), stepper.handle, self.control
+        while not stepper.done:
+            if control is not None and stepper.k in self.pauses:
+                self._pause(stepper, control)
+            send(stepper.begin())
+            deadline = time.monotonic() + self.step_timeout
+            while not stepper.complete:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise StepTimeout(f"step {stepper.k}: no {stepper.missing()} within {self.step_timeout:g} s")
+                frame = recv(min(remaining, 0.5))
+                if frame is not None:
+                    handle(frame)
+            stepper.finish()
+            on_step()
+
+
+class RealtimeDriver:
+    def __init__(self, timing: Realtime, report: Report) -> None:
+        self.period, self.report = timing.period_s, report
+        #: how late each tick's SIM_Sync went out, s
+        self.jitter: list[float] = []
+
+    def drive(self, stepper: PlantStepper, bus: can.BusABC, on_step: OnStep) -> None:
+        """Reports ``clock`` (t0, period) first, so the supervisor can time process faults."""
+        recv, send, handle, now = bus.recv, sender(bus), stepper.handle, time.monotonic
+        period, jitter = self.period, self.jitter
+        t0 = now() + 0.05
+        self.report("clock", t0=t0, period=period)
+        for k in range(stepper.steps + 1):
+            target = t0 + k * period
+            while (left := target - now()) > 0:
+                frame = recv(left)
+                if frame is not None:
+                    handle(frame)
+            if k:
+                stepper.finish()
+                on_step()
+            if k < stepper.steps:
+                send(stepper.begin())
+                jitter.append(now() - target)
+
+
+Driver = LockstepDriver | RealtimeDriver
+
+
+def driver(timing: Timing, plan: FaultPlan, report: Report, *, step_timeout: float = 10.0,
+           control: Control | None = None, pauses: set[int] | frozenset[int] = frozenset()) -> Driver:
+    """The step clock for this timing."""
+    if isinstance(timing, Realtime):
+        return RealtimeDriver(timing, report)
+    return LockstepDriver(step_timeout, control, plan, set(pauses), report)

@@ -1,0 +1,169 @@
+"""The one translator from a validated :class:`Scenario` to the cores' parameter objects.
+
+Cores never see the whole scenario: the plant gets :class:`plant.node.PlantParams`, each ECU
+:class:`ecu.controller.ControllerParams` and :class:`ecu.logic.FailSafeParams`, the channel a
+seeded :class:`bus.loss.Channel`, every node its :class:`bus.timing.Timing` and the
+:class:`bus.factory.BusSpec` of the bus it opens.  The twin, the node processes and the studies
+all build them here, so they start from exactly the same objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bus import loss
+from bus.codec import Codec
+from bus.factory import BusSpec
+from bus.timing import Lockstep, Realtime, Timing
+from ecu.controller import ControllerParams, Mode
+from ecu.logic import FailSafeParams
+from ecusim.scenario import (
+    BernoulliLoss,
+    DistanceLoss,
+    GilbertElliottLoss,
+    PerfectLoss,
+    Scenario,
+    ScenarioError,
+    TraceLoss,
+)
+from plant.fallback import MonitorParams
+from plant.leader import LeaderProfile, ProfileError
+from plant.node import PlantParams
+
+
+def loss_model(sc: Scenario) -> loss.LossModel:
+    cfg = sc.channel.loss
+    if isinstance(cfg, PerfectLoss):
+        return loss.Perfect()
+    if isinstance(cfg, BernoulliLoss):
+        return loss.Bernoulli(cfg.loss_1hop, cfg.loss_2hop)
+    if isinstance(cfg, DistanceLoss):
+        return loss.DistancePDR(cfg.range_m, cfg.m, cfg.interference, cfg.interference_range_m)
+    if isinstance(cfg, GilbertElliottLoss):
+        return loss.GilbertElliott(cfg.p_good_to_bad, cfg.p_bad_to_good, cfg.loss_good, cfg.loss_bad)
+    if isinstance(cfg, TraceLoss):
+        return loss.Trace(_trace_rows(cfg.path), default=cfg.default)
+    raise AssertionError(f"unhandled loss model {cfg!r}")
+
+
+def _trace_rows(path: Path) -> np.ndarray:
+    """The rows ``step, src, dst, delivered`` of a loss trace CSV (a header line, then integers)."""
+    try:
+        rows = np.loadtxt(path, delimiter=",", skiprows=1, dtype=np.int64, ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(f"channel.loss.path: {path}: {' '.join(str(exc).split())[:200]}") from None
+    if rows.size and rows.shape[1] != 4:
+        raise ScenarioError(f"channel.loss.path: {path}: expected 4 columns step,src,dst,delivered")
+    return rows
+
+
+def step_of(sc: Scenario, t: float) -> int:
+    return int(round(t / sc.dt))
+
+
+def outages(sc: Scenario) -> list[loss.Outage]:
+    return [
+        loss.Outage(step_of(sc, o.start), step_of(sc, o.start + o.duration), o.src, o.dst)
+        for o in sc.channel.outages
+    ]
+
+
+def channel(sc: Scenario) -> loss.Channel:
+    links = loss.platoon_links(sc.platoon.followers)
+    return loss.Channel(links, loss_model(sc), seed=sc.seed, outages=outages(sc))
+
+
+def controller_params(sc: Scenario) -> ControllerParams:
+    c = sc.controller
+    return ControllerParams(
+        w={m: getattr(c.w, m.name) for m in Mode},
+        h_d=c.h_d,
+        L=c.L,
+        T=sc.dt,
+        vehicle_length=sc.platoon.vehicle_length,
+        policy=c.policy,
+        discretisation=c.discretisation,
+    )
+
+
+def ecu_failsafe(sc: Scenario) -> FailSafeParams:
+    e = sc.failsafe.ecu
+    return FailSafeParams(sensor_timeout_s=e.sensor_timeout_s, decel=e.decel, max_jerk=e.max_jerk)
+
+
+def monitor_params(sc: Scenario) -> MonitorParams:
+    p = sc.failsafe.plant
+    return MonitorParams(hold_s=p.hold_s, decel=p.decel, jerk=p.jerk)
+
+
+def timing(sc: Scenario) -> Timing:
+    if sc.timing.mode == "realtime":
+        return Realtime(period_s=sc.dt / sc.timing.speedup)
+    return Lockstep()
+
+
+def bus_spec(sc: Scenario, host: str | None = None, port: int | None = None) -> BusSpec:
+    """The scenario's ``bus:`` section, with a host or port given on the command line."""
+    options = dict(sc.bus.options)
+    if host is not None:
+        options["host"] = host
+    if port is not None:
+        options["port"] = port
+    return BusSpec(interface=sc.bus.interface, channel=sc.bus.channel, options=options)
+
+
+def load_codec(sc: Scenario) -> Codec:
+    """The scenario's DBC, which must define every follower's messages."""
+    codec = Codec.load(sc.dbc)
+    if codec.followers < sc.platoon.followers:
+        raise ScenarioError(f"platoon.followers: {sc.platoon.followers} followers, but {sc.dbc} "
+                            f"defines fewer (regenerate it with `ecu-sim dbc --followers N`)")
+    return codec
+
+
+@dataclass(frozen=True)
+class Start:
+    profile: LeaderProfile
+    steps: int
+    x0: list[float]  # initial front-bumper positions, leader first
+    v0: list[float]
+
+
+def start(sc: Scenario) -> Start:
+    """Leader profile, number of steps and the initial platoon state.
+
+    Every vehicle starts at v0 (default: the leader's first speed, the lead-in's if there is one), spaced
+    x_{i-1} - x_i = h_d v0 + L (zero spacing error, eq. 5) unless the scenario
+    sets initial_spacing.
+    """
+    try:
+        profile = LeaderProfile.load(sc.leader.profile)
+    except ProfileError as exc:
+        raise ScenarioError(f"leader.profile: {exc}") from None
+    lead = sc.leader.lead_in
+    if lead is not None:  # a synthetic lead-in before the recorded data (scenario key leader.lead_in)
+        profile = profile.with_lead_in(lead.from_speed, lead.duration)
+    if abs(profile.dt - sc.dt) > 1e-9:
+        raise ScenarioError(f"dt: {sc.dt} s differs from the leader profile's step {profile.dt} s")
+    steps = sc.steps(profile.duration)
+    if steps > len(profile.v) - 1:
+        raise ScenarioError(
+            f"duration: {sc.duration} s is longer than the leader profile ({profile.duration} s)"
+        )
+    v_start = float(profile.v[0]) if sc.platoon.initial_speed is None else sc.platoon.initial_speed
+    spacing = sc.platoon.initial_spacing
+    if spacing is None:
+        spacing = sc.controller.h_d * v_start + sc.controller.L
+    n = sc.platoon.followers
+    x0 = [-i * spacing for i in range(n + 1)]
+    v0 = [float(profile.v[0])] + [v_start] * n
+    return Start(profile=profile, steps=steps, x0=x0, v0=v0)
+
+
+def plant_params(sc: Scenario, st: Start | None = None) -> PlantParams:
+    st = st if st is not None else start(sc)
+    return PlantParams(x0=tuple(st.x0), v0=tuple(st.v0), leader_u=st.profile.commands(), T=sc.dt,
+                       vehicle_length=sc.platoon.vehicle_length, steps=st.steps, monitor=monitor_params(sc))

@@ -1,0 +1,254 @@
+"""The node roles a run is made of, each a function that runs one process's job.
+
+``run_ecu``, ``run_channel`` and ``run_plant`` build their core from the scenario (through the
+one translator, :mod:`ecusim.params`) and hand it to the process shell (:mod:`ecusim.shell`)
+or the plant's step clock (:mod:`ecusim.clock`); ``run_hub``, ``run_recorder`` and
+``run_babbler`` are the bus, the recorder and the rogue node of ``babbling_node``.  The
+supervisor forks one process per role; ``ecu-sim node`` runs one alone.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from bus.channel import ChannelCore
+from bus.codec import Codec
+from bus.errors import BusLost, HubError
+from bus.factory import BusSpec, open_bus
+from bus.hub import Hub
+from bus.protocol import END_OF_RUN
+from bus.recorder import Recorder
+from bus.stats import DEFAULT_BITRATE, analyze_log, dbc_bitrate, frame_bits, message_names
+from bus.timing import Realtime
+from ecu.node import EcuCore
+from ecusim import params
+from ecusim.clock import EndRequested, StepTimeout, driver
+from ecusim.faults import FaultPlan
+from ecusim.metrics import write_run
+from ecusim.proc import Stop
+from ecusim.result import RunResult
+from ecusim.scenario import FaultConfig, Scenario
+from ecusim.shell import (
+    EXIT_BUS_LOST,
+    EXIT_OK,
+    EXIT_STEP_TIMEOUT,
+    EXIT_STOPPED,
+    Control,
+    Report,
+    listen,
+    print_report,
+    sender,
+    serve,
+)
+from plant.node import PlantStepper
+
+Injected = Iterable[tuple[FaultConfig | dict, int]]
+
+
+def plan_for(sc: Scenario, injected: Injected = ()) -> FaultPlan:
+    """The run's fault plan: the scenario's faults, then those injected so far ((fault, step) pairs)."""
+    plan = FaultPlan(sc)
+    for fault, now in injected:
+        plan.add(fault, now)
+    return plan
+
+
+def run_ecu(sc: Scenario, vehicle: int, spec: BusSpec, codec: Codec, report: Report = print_report,
+            control: Control | None = None, injected: Injected = ()) -> int:
+    timing, plan = params.timing(sc), plan_for(sc, injected)
+    core = EcuCore(codec, params.controller_params(sc), vehicle, timing, params.ecu_failsafe(sc), plan)
+    return serve(spec, core, timing, report, f"ecu{vehicle}", control, plan)
+
+
+def run_channel(sc: Scenario, spec: BusSpec, codec: Codec, report: Report = print_report,
+                control: Control | None = None, injected: Injected = ()) -> int:
+    timing, plan = params.timing(sc), plan_for(sc, injected)
+    core = ChannelCore(codec, params.channel(sc), sc.platoon.followers, plan)
+    return serve(spec, core, timing, report, "channel", control, plan, deadline_s=timing.channel_deadline_s)
+
+
+def run_babbler(spec: BusSpec, frame_id: int, rate_hz: float, report: Report = print_report) -> int:
+    """A babbling node: ``frame_id`` frames with 8 data bytes at ``rate_hz`` until SIGTERM."""
+    bus = open_bus(spec)
+    send = sender(bus)
+    batch = max(1, int(rate_hz / 200))  # frames per write, about 200 writes a second
+    period = batch / rate_hz
+    sent = 0
+    try:
+        report("ready", node="babbler")
+        t_next = time.monotonic()
+        while True:
+            frames = [can.Message(arbitration_id=frame_id, is_extended_id=False,
+                                  data=(sent + j).to_bytes(8, "little")) for j in range(batch)]
+            send(frames)
+            sent += batch
+            t_next += period
+            pause = t_next - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+    except BusLost as exc:
+        report("exit", node="babbler", reason=f"bus lost: {exc}", frames=sent)
+        return EXIT_BUS_LOST
+    except Stop:
+        report("exit", node="babbler", reason="stopped", frames=sent)
+        raise
+    finally:
+        bus.shutdown()
+
+
+def run_hub(host: str, port: int, report: Report = print_report) -> int:
+    """The hub (bus.hub.Hub) as a supervised node: reports ``ready`` with its port, serves until
+    SIGTERM, then reports its statistics."""
+
+    async def serve_hub() -> None:
+        hub = Hub(host, port)
+        try:
+            await hub.start()
+        except HubError as exc:
+            hint = " (another run or `ecu-sim bus` on that port? --port 0 picks a free one)" if port else ""
+            raise HubError(f"{exc}{hint}") from None
+        stop = asyncio.Event()
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+        report("ready", node="hub", port=hub.port)
+        try:
+            await stop.wait()
+        finally:
+            await hub.stop()
+            report("exit", node="hub", reason="stopped", stats=hub.stats().to_dict())
+
+    asyncio.run(serve_hub())
+    return EXIT_OK
+
+
+def run_recorder(sc: Scenario, spec: BusSpec, codec: Codec, path: Path, report: Report = print_report,
+                 progress_every_s: float = 0.25) -> int:
+    """Write every frame to ``path`` (candump -L) until the end-of-run SIM_Sync; report the frames
+    and their bits on the wire (worst-case stuffing, bus.stats) for the live bus load."""
+    end = codec.encode("SIM_Sync", {"Step": END_OF_RUN})
+    end_id, end_data = end.arbitration_id, bytes(end.data)
+    bits_of = {(dlc, ext): frame_bits(dlc, ext) for dlc in range(9) for ext in (False, True)}
+    bus = open_bus(spec)
+    rec = Recorder(None, path, channel=spec.channel or "vcan0")
+    bits, step, next_report = 0, 0, 0.0
+    try:
+        report("ready", node="recorder")
+        recv, write, now = bus.recv, rec.write, time.monotonic
+        while True:
+            frame = recv(1.0)
+            if frame is None:
+                continue
+            write(frame)
+            bits += bits_of[(min(frame.dlc, 8), frame.is_extended_id)]
+            if frame.arbitration_id == end_id:
+                if bytes(frame.data) == end_data:
+                    break
+                step = int(codec.decode(frame).signals["Step"])
+            if now() >= next_report:
+                next_report = now() + progress_every_s
+                report("bus", frames=rec.frames, bits=bits, step=step)
+        report("exit", node="recorder", reason="end of run", frames=rec.frames)
+        return EXIT_OK
+    except BusLost as exc:
+        report("exit", node="recorder", reason=f"bus lost: {exc}", frames=rec.frames)
+        return EXIT_BUS_LOST
+    finally:
+        rec.close()
+        bus.shutdown()
+
+
+def bitrate(codec: Codec) -> int:
+    """The nominal bitrate of the DBC's bus (bus load is a share of it), else 500 kbit/s."""
+    return dbc_bitrate(codec.db) or DEFAULT_BITRATE
+
+
+def bus_summary(log_path: Path, codec: Codec, sim_time_s: float | None = None) -> dict:
+    """Frame counts, rates and bus load of a recorded run (bus.stats on the log).
+
+    In lockstep the frames of ``sim_time_s`` simulated seconds pass in less wall time, so rates
+    and load are taken over the simulated time: the load the same traffic puts on a real bus
+    at the design cycle of 100 ms. (Wall-clock windows would only measure the emulator's speed.)
+    """
+    d: dict[str, Any] = analyze_log(log_path, bitrate=bitrate(codec), names=message_names(codec.db),
+                                    duration=sim_time_s).to_dict()
+    if sim_time_s is not None:
+        d["basis"] = "simulated time"
+        for ch in d["channels"].values():
+            ch.pop("peak_window_load_percent", None)
+            ch.pop("windows_over_threshold", None)
+    else:
+        d["basis"] = "wall time"
+    return d
+
+
+def _percentiles_ms(xs: list[float]) -> dict:
+    if not xs:
+        return {}
+    a = np.asarray(xs) * 1000.0
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: Report = print_report,
+              step_timeout: float = 10.0, progress_every_s: float = 0.2, figures: bool = True,
+              control: Control | None = None, injected: Injected = (), pauses: Iterable[int] = ()) -> int:
+    """Step the platoon over the bus (lockstep or real time) and write the run folder, also when it fails.
+
+    With a control pipe (lockstep), the plant pauses before every step in ``pauses`` and every
+    process-fault edge of its plan, and waits there for the supervisor's ``go``."""
+    timing, plan = params.timing(sc), plan_for(sc, injected)
+    stepper = PlantStepper(codec, params.plant_params(sc), plan, timing)
+    clock = driver(timing, plan, report, step_timeout=step_timeout, control=control, pauses=set(pauses))
+    bus = open_bus(spec)
+    listen(bus, stepper.listen)
+    status, error = EXIT_OK, None
+    t0 = time.perf_counter()
+    next_report = [0.0]
+
+    def on_step() -> None:
+        t = time.perf_counter()
+        if t >= next_report[0]:
+            next_report[0] = t + progress_every_s
+            k = stepper.k
+            report("progress", step=k, steps=stepper.steps, t=k * sc.dt, wall=t - t0,
+                   modes=stepper.record.M[k - 1, 1:].tolist())
+
+    try:
+        report("ready", node="plant")
+        try:
+            clock.drive(stepper, bus, on_step)
+        except EndRequested as exc:
+            error = str(exc)  # a test ended the run early: what ran is complete
+        bus.send(stepper.end_frame())
+    except StepTimeout as exc:
+        status, error = EXIT_STEP_TIMEOUT, str(exc)
+    except BusLost as exc:
+        status, error = EXIT_BUS_LOST, f"bus lost: {exc}"
+    except Stop:
+        status, error = EXIT_STOPPED, f"stopped at step {stepper.k} (SIGTERM)"
+    finally:
+        # what ran is written, also when the supervisor's SIGTERM arrives meanwhile
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+        wall = time.perf_counter() - t0
+        bus.shutdown()
+        result = RunResult.of(sc, stepper.recording(wall))
+        extra: dict[str, Any] = {"engine": timing.name, "complete": status == EXIT_OK, "error": error,
+                                 "rejected_commands": stepper.rejected_cmds, "stale_commands": stepper.stale_cmds}
+        if isinstance(timing, Realtime):
+            extra["timing"] = {"mode": "realtime", "speedup": sc.timing.speedup, "period_ms": 1000 * timing.period_s,
+                               "jitter_ms": _percentiles_ms(clock.jitter), "deadline_misses": stepper.misses,
+                               "late_commands": stepper.late_cmds}
+        summary = write_run(result, folder, extra=extra)
+        if figures and len(result.t):
+            from ecusim.figures import write_figures  # matplotlib: optional heavy import
+
+            write_figures(result, folder)
+        report("done", node="plant", status=status, error=error, folder=str(folder), summary=summary)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+    return status
