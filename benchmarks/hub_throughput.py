@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/hub_throughput.py [--reps 5] [--procs 12] [--ticks 600] [--quick]
 
-Runs a hub subprocess (bus.hub.HubProcess) on 127.0.0.1 and client processes (fork) that open
+Runs a hub subprocess (bus.hub_process.HubProcess) on 127.0.0.1 and client processes (fork) that open
 the bus through bus.factory.open_bus, and prints medians over --reps repetitions of:
 
   (a) fan-out: 1 sender process blasting N frames -> 12 receiver processes: delivered frames/s
@@ -43,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import can  # noqa: E402
 
 from bus.factory import open_bus  # noqa: E402
-from bus.hub import HubProcess  # noqa: E402
+from bus.hub_process import HubProcess  # noqa: E402
 from ecusim.scenario import BusConfig  # noqa: E402
 
 CTX = mp.get_context("fork")

@@ -1,8 +1,8 @@
-"""Run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1.
+"""The socketcand-protocol hub (the virtual CAN bus): an asyncio TCP server on 127.0.0.1.
 
-The hub is an asyncio TCP server speaking socketcand's rawmode protocol, so python-can's
-stock ``interface="socketcand"`` client (and any other socketcand client) connects to it
-unchanged::
+The hub is an asyncio TCP server speaking socketcand's rawmode protocol (the grammar is in
+:mod:`bus.hub_protocol`), so python-can's stock ``interface="socketcand"`` client (and any
+other socketcand client) connects to it unchanged::
 
     server: < hi >                        client: < open vcan0 >
     server: < ok >                        client: < rawmode >
@@ -26,13 +26,12 @@ Robustness rules (DESIGN section 2):
 - each client has a bounded output queue (``queue_limit`` bytes in the transport's write
   buffer); frames that do not fit are dropped for that client only, and counted.
 
-``python -m bus.hub`` and ``ecu-sim bus`` run it standalone; :class:`HubProcess` runs it as a
-subprocess for tests, benchmarks and the node launcher.
+``python -m bus.hub_cli`` and ``ecu-sim bus`` run it standalone (:mod:`bus.hub_cli`);
+:class:`bus.hub_process.HubProcess` runs it as a subprocess for tests, benchmarks and tools.
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import collections
 import dataclasses
@@ -40,19 +39,35 @@ import ipaddress
 import json
 import logging
 import os
-import queue
 import re
-import signal
 import socket
-import subprocess
-import sys
-import threading
 import time
-import weakref
-from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias, cast
 
-log = logging.getLogger("bus.hub")  # also when run as __main__
+from bus.errors import HubError
+from bus.hub_protocol import (
+    ECHO_LINE,
+    FRAME_LINE,
+    HI_LINE,
+    MAX_LINE,
+    OK_LINE,
+    STAMP_FORMAT,
+    STATE_HI,
+    STATE_OPEN,
+    STATE_RAW,
+    Echo,
+    Open,
+    RawFilter,
+    RawMode,
+    Send,
+    parse_command,
+    parse_send,
+)
+
+__all__ = ["DEFAULT_CHANNEL", "DEFAULT_HOST", "DEFAULT_PORT", "MAX_ERRORS", "QUEUE_LIMIT", "READY_RE", "SETTLE_S",
+           "ChannelStats", "ClientStats", "Hub", "HubError", "HubStats", "IdStats", "check_host", "connect_line"]
+
+log = logging.getLogger(__name__)
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 29536
@@ -60,20 +75,8 @@ DEFAULT_CHANNEL = "vcan0"
 QUEUE_LIMIT = 1 << 20  # bytes waiting in one client's write buffer before frames are dropped
 SETTLE_S = 0.25  # hold frames for a new client this long after its rawmode < ok > (or until it sends)
 MAX_ERRORS = 100  # malformed lines in a row before a client is disconnected
-MAX_LINE = 200  # bytes without '>' before a line counts as oversized
-MAX_CHANNEL_NAME = 64
 READ_SIZE = 1 << 16
-READY_RE = re.compile(r"socketcand hub on (\S+):(\d+)")
-STATS_PREFIX = "stats-json "
-
-_HEX = b"0123456789abcdefABCDEF"
-_DLC = {b"%d" % i: i for i in range(9)}
-_OK = b"< ok >"
-_HI, _RAW, _OPEN = 0, 2, 1  # client states
-
-
-class HubError(Exception):
-    """A hub that cannot start (refused host, port in use); the message is one line."""
+READY_RE = re.compile(r"socketcand hub on (\S+):(\d+)")  # matches connect_line()
 
 
 def check_host(host: str, allow_remote: bool) -> None:
@@ -137,7 +140,7 @@ class HubStats:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "HubStats":
+    def from_dict(cls, d: dict[str, Any]) -> HubStats:
         chans = {name: ChannelStats(**{**c, "ids": {k: IdStats(**v) for k, v in c["ids"].items()}})
                  for name, c in d["channels"].items()}
         return cls(**{**d, "channels": chans, "peers": [ClientStats(**p) for p in d["peers"]]})
@@ -156,6 +159,10 @@ class HubStats:
         return "\n".join(lines)
 
 
+#: one read's frames in a channel's batch: (sender, joined lines, n, lines, normalised IDs)
+_Batch: TypeAlias = "tuple[_Client, bytes, int, list[bytes], list[bytes]]"
+
+
 class _Channel:
     __slots__ = ("name", "receivers", "batch", "dirty", "frames", "bytes", "dropped", "clients",
                  "clients_total", "ids")
@@ -163,46 +170,13 @@ class _Channel:
     def __init__(self, name: str):
         self.name = name
         self.receivers: list[_Client] = []  # copy-on-write: safe to iterate while clients leave
-        # (sender, joined lines, n, lines, normalised IDs) since the last flush
-        self.batch: list[tuple[_Client, bytes, int, list[bytes], list[bytes]]] = []
+        self.batch: list[_Batch] = []  # since the last flush
         self.dirty = False
         self.frames = self.bytes = self.dropped = self.clients = self.clients_total = 0
         self.ids: dict[bytes, list[int]] = {}
 
 
-# ----------------------------------------------------------------------------- protocol
-
-
-def parse_send(parts: list[bytes]) -> tuple[bytes, int, bytes] | None:
-    """``[b"<", b"send", ID, DLC, *bytes]`` -> (normalised ID, DLC, contiguous upper hex) or None.
-
-    IDs of 1-3 hex digits are standard (<= 0x7FF), 8 digits extended (<= 0x1FFFFFFF); the DLC is
-    0..8 and must match the number of data bytes (1-2 hex digits each).
-    """
-    cid, dlc_txt = parts[2], parts[3]
-    n = len(cid)
-    dlc = _DLC.get(dlc_txt)
-    if dlc is None or len(parts) != 4 + dlc or cid.translate(None, _HEX):
-        return None
-    if n == 8:
-        if int(cid, 16) > 0x1FFFFFFF:
-            return None
-        idnorm = cid.upper()
-    elif n <= 3:
-        value = int(cid, 16)
-        if value > 0x7FF:
-            return None
-        idnorm = b"%03X" % value
-    else:
-        return None
-    data = b"".join(parts[4:])
-    if len(data) != 2 * dlc:
-        if any(len(p) > 2 for p in parts[4:]):
-            return None
-        data = b"".join(p.rjust(2, b"0") for p in parts[4:])
-    if data.translate(None, _HEX):
-        return None
-    return idnorm, dlc, data.upper()
+# ----------------------------------------------------------------------------- a client
 
 
 class _Client(asyncio.BufferedProtocol):
@@ -212,11 +186,13 @@ class _Client(asyncio.BufferedProtocol):
     ``recv(256 KiB)`` costs an mmap/mremap/munmap per read.
     """
 
-    def __init__(self, hub: "Hub"):
+    #: set by connection_made (the hub only sees a client after it: Hub._joined)
+    transport: asyncio.Transport
+
+    def __init__(self, hub: Hub):
         self.hub = hub
-        self.transport: asyncio.Transport | None = None
         self.peer = "?"
-        self.state = _HI
+        self.state = STATE_HI
         self.channel: _Channel | None = None
         self.ready = False  # may be sent frames (its < ok >s went out alone)
         self.closing = False
@@ -233,7 +209,8 @@ class _Client(asyncio.BufferedProtocol):
 
     # -- asyncio callbacks
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.transport = transport  # type: ignore[assignment]
+        # a TCP server's transports are stream transports (asyncio's _SelectorSocketTransport)
+        self.transport = cast(asyncio.Transport, transport)
         sock = transport.get_extra_info("socket")
         if sock is not None:
             try:
@@ -243,7 +220,7 @@ class _Client(asyncio.BufferedProtocol):
         peer = transport.get_extra_info("peername")
         self.peer = f"{peer[0]}:{peer[1]}" if peer else "?"
         self.hub._joined(self)
-        transport.write(b"< hi >")  # type: ignore[attr-defined]
+        self.transport.write(HI_LINE)
 
     def connection_lost(self, exc: Exception | None) -> None:
         self.closing = True
@@ -277,12 +254,13 @@ class _Client(asyncio.BufferedProtocol):
         self.tail = tail
         if not tokens:
             return
-        if self.state == _RAW and not self.ready:
+        if self.state == STATE_RAW and not self.ready:
             self.make_ready()  # it read its < ok >: it has sent something since
         ch = self.channel
         lines: list[bytes] = []
         ids: list[bytes] = []
-        stamp = b"%.6f" % time.time()
+        stamp = STAMP_FORMAT % time.time()
+        frame_fmt = FRAME_LINE
         nbytes = 0
         for tok in tokens:
             parts = tok.split()
@@ -291,7 +269,7 @@ class _Client(asyncio.BufferedProtocol):
                 frame = parse_send(parts)
                 if frame is not None:  # the hot path, inlined
                     idnorm, dlc, hexdata = frame
-                    lines.append(b"< frame %s %s %s >" % (idnorm, stamp, hexdata))
+                    lines.append(frame_fmt % (idnorm, stamp, hexdata))
                     ids.append(idnorm)
                     nbytes += dlc
                     st = ch.ids.get(idnorm)
@@ -306,11 +284,12 @@ class _Client(asyncio.BufferedProtocol):
                 break
             ch = self.channel
         if lines:
+            assert ch is not None  # lines come from sends, which need an open channel
             n = len(lines)
             self.frames_in += n
-            ch.frames += n  # type: ignore[union-attr]
-            ch.bytes += nbytes  # type: ignore[union-attr]
-            self.hub._enqueue(ch, self, b"".join(lines), n, lines, ids)  # type: ignore[arg-type]
+            ch.frames += n
+            ch.bytes += nbytes
+            self.hub._enqueue(ch, self, b"".join(lines), n, lines, ids)
 
     # -- everything but a well-formed send
     def _slow(self, tok: bytes, lines: list[bytes], stamp: bytes, ids: list[bytes]) -> None:
@@ -331,47 +310,32 @@ class _Client(asyncio.BufferedProtocol):
             tok = tok[i:]
 
     def _command(self, parts: list[bytes], lines: list[bytes], stamp: bytes, ids: list[bytes]) -> bool:
-        if len(parts) < 2 or parts[0] != b"<":
+        cmd = parse_command(parts, self.state)
+        if cmd is None:
             return False
-        cmd, n = parts[1], len(parts)
-        if cmd == b"send" and n > 3 and self.channel is not None:
-            frame = parse_send(parts)
-            if frame is None:
-                return False
-            idnorm, dlc, hexdata = frame
-            lines.append(b"< frame %s %s %s >" % (idnorm, stamp, hexdata))
-            ids.append(idnorm)
-            ch = self.channel
-            ch.bytes += dlc
-            st = ch.ids.setdefault(idnorm, [0, 0])
-            st[0] += 1
-            st[1] += dlc
-        elif cmd == b"open" and n == 3 and self.state == _HI:
-            name = parts[2]
-            if len(name) > MAX_CHANNEL_NAME or not name.isascii() or b"<" in name:
-                return False
-            self.state = _OPEN
-            self.hub._open(self, name.decode("ascii"))
-            self.transport.write(_OK)  # type: ignore[union-attr]
-        elif cmd == b"rawmode" and n == 2 and self.state == _OPEN:
-            self.state = _RAW
-            self.transport.write(_OK)  # type: ignore[union-attr]
-            self.hub._subscribe(self)
-            self.settle_handle = self.hub._loop.call_later(self.hub.settle, self.make_ready)  # type: ignore
-        elif cmd == b"rawfilter" and self.state == _RAW:
-            # The hub's one extension of the protocol (stock clients never send it): receive only
-            # these IDs (1-3 hex digits standard, 8 extended); no ID = everything again.
-            accept = set()
-            for cid in parts[2:]:
-                norm = parse_send([b"<", b"send", cid, b"0"])
-                if norm is None:
-                    return False
-                accept.add(norm[0])
-            self.accept = frozenset(accept) if accept else None
-        elif cmd == b"echo" and n == 2:
-            self.transport.write(b"< echo >")  # type: ignore[union-attr]
-        else:
-            return False
+        match cmd:
+            case Send(can_id=idnorm, dlc=dlc, data=hexdata):
+                ch = self.channel
+                assert ch is not None  # sends are accepted once the channel is open
+                lines.append(FRAME_LINE % (idnorm, stamp, hexdata))
+                ids.append(idnorm)
+                ch.bytes += dlc
+                st = ch.ids.setdefault(idnorm, [0, 0])
+                st[0] += 1
+                st[1] += dlc
+            case Open(channel=name):
+                self.state = STATE_OPEN
+                self.hub._open(self, name)
+                self.transport.write(OK_LINE)
+            case RawMode():
+                self.state = STATE_RAW
+                self.transport.write(OK_LINE)
+                self.hub._subscribe(self)
+                self.settle_handle = self.hub._loop.call_later(self.hub.settle, self.make_ready)
+            case RawFilter(accept=accept):
+                self.accept = accept
+            case Echo():
+                self.transport.write(ECHO_LINE)
         return True
 
     def _bad(self, what: bytes | str) -> None:
@@ -385,7 +349,7 @@ class _Client(asyncio.BufferedProtocol):
             self.kicked = True
             self.hub.kicked += 1
             self.closing = True
-            self.transport.close()  # type: ignore[union-attr]
+            self.transport.close()
 
     # -- output
     def make_ready(self) -> None:
@@ -396,7 +360,7 @@ class _Client(asyncio.BufferedProtocol):
             self.settle_handle.cancel()
             self.settle_handle = None
         if self.held:
-            self.transport.write(b"".join(self.held))  # type: ignore[union-attr]
+            self.transport.write(b"".join(self.held))
             self.frames_out += self.held_frames
             self.held = []
             self.held_bytes = self.held_frames = 0
@@ -414,19 +378,21 @@ class _Client(asyncio.BufferedProtocol):
                 self.held_frames += n
             return
         tr = self.transport
-        if tr.is_closing():  # type: ignore[union-attr]
+        if tr.is_closing():
             return  # a dead peer: connection_lost is on its way
-        if tr.get_write_buffer_size() + len(data) > limit:  # type: ignore[union-attr]
+        if tr.get_write_buffer_size() + len(data) > limit:
             self._drop(n)
         else:
-            tr.write(data)  # type: ignore[union-attr]
+            tr.write(data)
             self.frames_out += n
 
     def _drop(self, n: int) -> None:
         if self.dropped == 0:
             log.warning("%s: output queue full: dropping frames for this client", self.peer)
         self.dropped += n
-        self.channel.dropped += n  # type: ignore[union-attr]
+        ch = self.channel
+        assert ch is not None  # frames are delivered to subscribed clients only
+        ch.dropped += n
 
     def snapshot(self) -> ClientStats:
         return ClientStats(peer=self.peer, channel=self.channel.name if self.channel else None,
@@ -440,6 +406,8 @@ class _Client(asyncio.BufferedProtocol):
 
 class Hub:
     """The socketcand-protocol hub: ``await start()``, ``port``, ``stats()``, ``await stop()``."""
+
+    _loop: asyncio.AbstractEventLoop  # set by start(); clients (and their callbacks) exist only after it
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = 0, *, allow_remote: bool = False,
                  queue_limit: int = QUEUE_LIMIT, settle: float = SETTLE_S, max_errors: int = MAX_ERRORS):
@@ -457,8 +425,7 @@ class Hub:
         self._departed: collections.deque[ClientStats] = collections.deque(maxlen=256)
         self._dirty: list[_Channel] = []
         self._flush_handle: asyncio.Handle | None = None
-        self._server: asyncio.base_events.Server | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
+        self._server: asyncio.Server | None = None
         self._started = 0.0
         self._rbuf = memoryview(bytearray(READ_SIZE))  # shared by all clients: reads are sequential
         self._all_gone: asyncio.Event | None = None
@@ -488,13 +455,13 @@ class Hub:
         self._all_gone = asyncio.Event()
         for c in list(self._clients):
             c.closing = True
-            c.transport.close()  # type: ignore[union-attr]
+            c.transport.close()
         if self._clients:
             try:
                 await asyncio.wait_for(self._all_gone.wait(), grace)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 for c in list(self._clients):
-                    c.transport.abort()  # type: ignore[union-attr]
+                    c.transport.abort()
                 await asyncio.sleep(0)
         await self._server.wait_closed()
         self._server = None
@@ -539,7 +506,8 @@ class Hub:
 
     def _subscribe(self, c: _Client) -> None:
         ch = c.channel
-        ch.receivers = ch.receivers + [c]  # type: ignore[union-attr]
+        assert ch is not None  # rawmode comes after open
+        ch.receivers = ch.receivers + [c]
 
     def _enqueue(self, ch: _Channel, sender: _Client, data: bytes, n: int, lines: list[bytes],
                  ids: list[bytes]) -> None:
@@ -549,7 +517,7 @@ class Hub:
             self._dirty.append(ch)
             if self._flush_handle is None:
                 # after every socket that was readable in this loop iteration: one write per client
-                self._flush_handle = self._loop.call_soon(self._flush)  # type: ignore[union-attr]
+                self._flush_handle = self._loop.call_soon(self._flush)
 
     def _flush(self) -> None:
         self._flush_handle = None
@@ -557,16 +525,18 @@ class Hub:
         for ch in dirty:
             ch.dirty = False
             batch, ch.batch = ch.batch, []
-            everything = total = senders = None
+            everything, total = b"", 0
+            senders: set[_Client] | None = None  # of a batch of several reads, computed once
             for c in ch.receivers:
-                if c.accept is not None:
-                    self._deliver_filtered(c, batch)
+                accept = c.accept
+                if accept is not None:
+                    self._deliver_filtered(c, accept, batch)
                     continue
                 if len(batch) == 1:
                     if batch[0][0] is not c:
                         c.deliver(batch[0][1], batch[0][2])
                     continue
-                if everything is None:
+                if senders is None:
                     everything = b"".join([b[1] for b in batch])
                     total = sum(b[2] for b in batch)
                     senders = {b[0] for b in batch}
@@ -578,15 +548,14 @@ class Hub:
                     c.deliver(everything, total)
 
     @staticmethod
-    def _deliver_filtered(c: _Client, batch) -> None:
-        accept = c.accept
+    def _deliver_filtered(c: _Client, accept: frozenset[bytes], batch: list[_Batch]) -> None:
         lines = [line for sender, _, _, ls, ids in batch if sender is not c
-                 for line, cid in zip(ls, ids) if cid in accept]
+                 for line, cid in zip(ls, ids, strict=False) if cid in accept]
         if lines:
             c.deliver(b"".join(lines), len(lines))
 
 
-# ----------------------------------------------------------------------------- command line
+# ----------------------------------------------------------------------------- how to connect
 
 
 def connect_line(host: str, port: int, channel: str = DEFAULT_CHANNEL) -> str:
@@ -598,225 +567,3 @@ def connect_line(host: str, port: int, channel: str = DEFAULT_CHANNEL) -> str:
             f"CAN_CONFIG='{cfg}', or: python -m can.logger -i socketcand -c {channel} "
             f"--bus-kwargs host={host} port={port} tcp_tune=True")
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--host", default=DEFAULT_HOST, help="address to bind (default: 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
-                        help=f"TCP port (default: {DEFAULT_PORT}; 0 = any free port)")
-    parser.add_argument("--allow-remote", action="store_true",
-                        help="allow binding an address other than loopback")
-    parser.add_argument("--queue-limit", type=int, default=QUEUE_LIMIT,
-                        help="bytes queued per client before its frames are dropped")
-    parser.add_argument("--stats-json", action="store_true",
-                        help=f"also print the stats as one '{STATS_PREFIX}{{...}}' line (on exit and on SIGUSR1)")
-
-
-def _say(text: str) -> None:
-    """Print a line; a closed stdout (the reader is gone) is not an error worth a traceback."""
-    try:
-        print(text, flush=True)
-    except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-
-
-def _print_stats_json(hub: Hub) -> None:
-    _say(STATS_PREFIX + json.dumps(hub.stats().to_dict()))
-
-
-async def _serve(args: argparse.Namespace) -> None:
-    hub = Hub(args.host, args.port, allow_remote=args.allow_remote, queue_limit=args.queue_limit)
-    await hub.start()
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    if args.stats_json:
-        loop.add_signal_handler(signal.SIGUSR1, _print_stats_json, hub)
-    _say(connect_line(args.host, hub.port))
-    try:
-        await stop.wait()
-    finally:
-        await hub.stop()
-    _say(hub.stats().format())
-    if args.stats_json:
-        _print_stats_json(hub)
-
-
-def run(args: argparse.Namespace) -> int:
-    """``ecu-sim bus``: serve until SIGINT/SIGTERM, then print the stats; 2 on a start error."""
-    try:
-        asyncio.run(_serve(args))
-    except HubError as exc:
-        print(f"ecu-sim bus: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-# ----------------------------------------------------------------------------- as a subprocess
-
-
-def _parent_death_signal():
-    """A preexec_fn giving the child SIGTERM when its parent thread dies (Linux), or None.
-
-    Built in the parent, so that the child runs no import between fork and exec.
-    """
-    if sys.platform != "linux":
-        return None
-    try:
-        import ctypes
-
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-
-    def set_pdeathsig() -> None:  # pragma: no cover - runs in the child
-        prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-    return set_pdeathsig
-
-
-def _reap(proc: subprocess.Popen, owner: int) -> None:
-    if os.getpid() == owner and proc.poll() is None:
-        proc.kill()
-        proc.wait(5)
-
-
-class HubProcess:
-    """The hub as a real subprocess (``python -m bus.hub --port 0``), for tests and tools.
-
-    ``with HubProcess() as hub: ... hub.port ...``; :meth:`stop` (or leaving the block, or the
-    object being collected, or this process exiting) terminates it, and kills it on timeout.
-    On Linux, when started from the main thread, the hub also gets SIGTERM if this process
-    dies without cleaning up (even by SIGKILL).
-    """
-
-    def __init__(self, host: str = DEFAULT_HOST, port: int = 0, *, allow_remote: bool = False,
-                 queue_limit: int | None = None, ready_timeout: float = 10.0):
-        check_host(host, allow_remote)
-        self.host = host
-        self._argv = [sys.executable, "-m", "bus.hub", "--host", host, "--port", str(port), "--stats-json"]
-        if allow_remote:
-            self._argv.append("--allow-remote")
-        if queue_limit is not None:
-            self._argv += ["--queue-limit", str(queue_limit)]
-        self._ready_timeout = ready_timeout
-        self._proc: subprocess.Popen | None = None
-        self._lines: queue.Queue[str | None] = queue.Queue()
-        self.port = 0
-        self.output: list[str] = []  # every stdout line read so far
-        self.final_stats: HubStats | None = None
-
-    def start(self) -> "HubProcess":
-        root = str(Path(__file__).resolve().parents[1])
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
-        self._proc = subprocess.Popen(self._argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                      text=True, env=env, cwd=root,
-                                      preexec_fn=_parent_death_signal() if self._tie_to_parent() else None)
-        self._finalizer = weakref.finalize(self, _reap, self._proc, os.getpid())
-        self._pump_thread = threading.Thread(target=self._pump, args=(self._proc.stdout,), daemon=True,
-                                             name="hub-stdout")
-        self._pump_thread.start()
-        try:
-            line = self._next_line(self._ready_timeout, lambda s: READY_RE.search(s) is not None)
-        except Exception:
-            self.stop()
-            raise
-        self.port = int(READY_RE.search(line).group(2))  # type: ignore[union-attr]
-        return self
-
-    @staticmethod
-    def _tie_to_parent() -> bool:
-        # PR_SET_PDEATHSIG fires when the *thread* that forked dies: only tie to the main thread
-        return threading.current_thread() is threading.main_thread()
-
-    def _pump(self, stream) -> None:
-        for line in stream:
-            self._lines.put(line.rstrip("\n"))
-        self._lines.put(None)
-
-    def _next_line(self, timeout: float, want) -> str:
-        deadline = time.monotonic() + timeout
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise TimeoutError(f"hub process: no expected output within {timeout} s")
-            try:
-                line = self._lines.get(timeout=remaining)
-            except queue.Empty:
-                continue
-            if line is None:
-                self._lines.put(None)
-                raise RuntimeError(f"hub process exited (status {self._proc.wait(5)}): "  # type: ignore
-                                   + " | ".join(self.output[-3:]))
-            self.output.append(line)
-            if want(line):
-                return line
-
-    @property
-    def pid(self) -> int:
-        return self._proc.pid if self._proc else 0
-
-    def alive(self) -> bool:
-        return self._proc is not None and self._proc.poll() is None
-
-    def bus_kwargs(self, channel: str = DEFAULT_CHANNEL) -> dict[str, Any]:
-        """kwargs for ``can.Bus(**kwargs)`` with python-can's stock socketcand client."""
-        return {"interface": "socketcand", "channel": channel, "host": self.host, "port": self.port,
-                "tcp_tune": True}
-
-    def stats(self, timeout: float = 5.0) -> HubStats:
-        """The running hub's counters (asked for with SIGUSR1)."""
-        self._proc.send_signal(signal.SIGUSR1)  # type: ignore[union-attr]
-        line = self._next_line(timeout, lambda s: s.startswith(STATS_PREFIX))
-        return HubStats.from_dict(json.loads(line[len(STATS_PREFIX):]))
-
-    def kill(self) -> None:
-        """SIGKILL the hub (no goodbye to its clients beyond the kernel closing the sockets)."""
-        if self.alive():
-            self._proc.kill()  # type: ignore[union-attr]
-            self._proc.wait(5)  # type: ignore[union-attr]
-
-    def stop(self, timeout: float = 5.0) -> HubStats | None:
-        """SIGTERM, wait (kill after ``timeout``); returns the final stats if the hub printed them."""
-        proc = self._proc
-        if proc is None:
-            return None
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                log.warning("hub process %d did not stop in %.1f s: killing it", proc.pid, timeout)
-                proc.kill()
-                proc.wait(5)
-        try:
-            while True:
-                line = self._next_line(2.0, lambda s: s.startswith(STATS_PREFIX))
-                self.final_stats = HubStats.from_dict(json.loads(line[len(STATS_PREFIX):]))
-        except (RuntimeError, TimeoutError):
-            pass
-        self._pump_thread.join(2.0)
-        if proc.stdout and not self._pump_thread.is_alive():
-            proc.stdout.close()
-        self._finalizer.detach()
-        return self.final_stats
-
-    def __enter__(self) -> "HubProcess":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bus.hub", description=__doc__.splitlines()[0])
-    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    add_arguments(ap)
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
-    return run(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

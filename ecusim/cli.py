@@ -144,7 +144,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 TOOLS = (
-    ("bus", "bus.hub", "run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1"),
+    ("bus", "bus.hub_cli", "run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1"),
     ("dump", "bus.sniffer", "candump-style live sniffer on any bus the factory can open"),
     ("busload", "bus.busload", "per-ID frame rates and bus load, like can-utils' canbusload"),
     ("record", "bus.recorder", "record every frame of a bus to a candump -L log"),

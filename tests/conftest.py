@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from bus.hub import HubProcess
+from bus.hub_process import HubProcess
 
 
 @pytest.fixture

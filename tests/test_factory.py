@@ -16,7 +16,7 @@ import pytest
 from can.interfaces.socketcand import SocketCanDaemonBus
 
 from bus.factory import STOCK_LOGGER, BusLost, BusUnavailable, FrameParser, HubBus, open_bus, quiet_stock_client
-from bus.hub import HubProcess
+from bus.hub_process import HubProcess
 from ecusim.scenario import BusConfig
 
 

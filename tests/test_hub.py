@@ -25,7 +25,8 @@ import pytest
 from can.interfaces.socketcand.socketcand import convert_ascii_message_to_can_message
 
 from bus.factory import BusLost, open_bus
-from bus.hub import Hub, HubError, HubProcess
+from bus.hub import Hub, HubError
+from bus.hub_process import HubProcess
 from ecusim.scenario import BusConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -494,7 +495,7 @@ def test_non_loopback_host_is_refused():
             Hub(host)
     Hub("0.0.0.0", allow_remote=True)  # allowed when asked explicitly (not started)
     Hub("localhost"), Hub("127.0.0.2"), Hub("::1")
-    proc = subprocess.run([sys.executable, "-m", "bus.hub", "--host", "0.0.0.0", "--port", "0"],
+    proc = subprocess.run([sys.executable, "-m", "bus.hub_cli", "--host", "0.0.0.0", "--port", "0"],
                           capture_output=True, text=True, timeout=20, cwd=ROOT)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
@@ -502,7 +503,7 @@ def test_non_loopback_host_is_refused():
 
 
 def test_a_port_in_use_is_one_line(hub):
-    proc = subprocess.run([sys.executable, "-m", "bus.hub", "--port", str(hub.port)],
+    proc = subprocess.run([sys.executable, "-m", "bus.hub_cli", "--port", str(hub.port)],
                           capture_output=True, text=True, timeout=20, cwd=ROOT)
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"ecu-sim bus: error: cannot bind 127.0.0.1:{hub.port}: address already in use"

@@ -294,7 +294,7 @@ def ecusim(*args):
 
 @pytest.fixture(scope="module")
 def hub():
-    from bus.hub import HubProcess
+    from bus.hub_process import HubProcess
 
     with HubProcess() as h:
         yield h
@@ -487,7 +487,7 @@ def test_tools_say_so_in_one_line_when_the_bus_is_not_there(procs):
 
 
 def test_tools_exit_when_the_hub_goes_away(procs, tmp_path):
-    from bus.hub import HubProcess
+    from bus.hub_process import HubProcess
 
     log = tmp_path / "bus.log"
     with HubProcess() as own:

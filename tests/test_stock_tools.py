@@ -28,7 +28,7 @@ PY = sys.executable
 
 @pytest.fixture(scope="module")
 def hub():
-    from bus.hub import HubProcess
+    from bus.hub_process import HubProcess
 
     with HubProcess() as h:
         yield h

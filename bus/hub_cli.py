@@ -1,0 +1,93 @@
+"""Run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1.
+
+The command line of the hub (:class:`bus.hub.Hub`): ``ecu-sim bus`` and ``python -m bus.hub_cli``
+serve until SIGINT/SIGTERM, printing first :func:`bus.hub.connect_line` (where the hub is and how
+to connect to it) and at the end the per-channel, per-ID counters; exit status 0, or 2 when the
+hub cannot start (one line on stderr). With ``--stats-json`` the counters are also printed as one
+``stats-json {...}`` line on exit and on SIGUSR1 (what :class:`bus.hub_process.HubProcess` reads).
+
+Like every bus tool it offers ``add_arguments(parser)`` and ``run(args) -> int`` (``ecusim.cli``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import signal
+import sys
+
+from bus.hub import DEFAULT_HOST, DEFAULT_PORT, QUEUE_LIMIT, Hub, HubError, connect_line
+
+__all__ = ["STATS_PREFIX", "add_arguments", "main", "run"]
+
+STATS_PREFIX = "stats-json "
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default=DEFAULT_HOST, help="address to bind (default: 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
+                        help=f"TCP port (default: {DEFAULT_PORT}; 0 = any free port)")
+    parser.add_argument("--allow-remote", action="store_true",
+                        help="allow binding an address other than loopback")
+    parser.add_argument("--queue-limit", type=int, default=QUEUE_LIMIT,
+                        help="bytes queued per client before its frames are dropped")
+    parser.add_argument("--stats-json", action="store_true",
+                        help=f"also print the stats as one '{STATS_PREFIX}{{...}}' line (on exit and on SIGUSR1)")
+
+
+def _say(text: str) -> None:
+    """Print a line; a closed stdout (the reader is gone) is not an error worth a traceback."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def _print_stats_json(hub: Hub) -> None:
+    _say(STATS_PREFIX + json.dumps(hub.stats().to_dict()))
+
+
+async def _serve(args: argparse.Namespace) -> None:
+    hub = Hub(args.host, args.port, allow_remote=args.allow_remote, queue_limit=args.queue_limit)
+    await hub.start()
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    if args.stats_json:
+        loop.add_signal_handler(signal.SIGUSR1, _print_stats_json, hub)
+    _say(connect_line(args.host, hub.port))
+    try:
+        await stop.wait()
+    finally:
+        await hub.stop()
+    _say(hub.stats().format())
+    if args.stats_json:
+        _print_stats_json(hub)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``ecu-sim bus``: serve until SIGINT/SIGTERM, then print the stats; 2 on a start error."""
+    try:
+        asyncio.run(_serve(args))
+    except HubError as exc:
+        print(f"ecu-sim bus: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bus.hub_cli", description=__doc__.splitlines()[0])
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_arguments(ap)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

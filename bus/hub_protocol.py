@@ -1,0 +1,154 @@
+"""The socketcand rawmode protocol as the hub speaks it: the grammar of a client's lines and the
+lines the hub writes. Pure functions on bytes; no sockets (the server is :mod:`bus.hub`).
+
+A line is ``<``, whitespace-separated tokens, ``>``. What a client may send, by its state
+(:data:`STATE_HI` after connecting, :data:`STATE_OPEN` after ``open``, :data:`STATE_RAW` after
+``rawmode``):
+
+- ``< open CHANNEL >`` (HI): join the bus named CHANNEL (at most :data:`MAX_CHANNEL_NAME` ASCII
+  bytes, no ``<``); the hub answers ``< ok >``;
+- ``< rawmode >`` (OPEN): start receiving frames; the hub answers ``< ok >``;
+- ``< send ID DLC B0 B1 ... >`` (OPEN, RAW): one frame; ID of 1-3 hex digits is standard
+  (<= 0x7FF), 8 digits extended (<= 0x1FFFFFFF); DLC 0..8, as many data bytes of 1-2 hex digits;
+- ``< rawfilter [ID ...] >`` (RAW): the hub's one extension of the protocol (stock clients never
+  send it): receive only these IDs; no ID = every frame again;
+- ``< echo >`` (any state): the hub answers ``< echo >``.
+
+What the hub writes: ``< hi >`` on connect, the ``< ok >``/``< echo >`` answers, and one
+``< frame ID SEC.USEC DATA >`` line per frame (:data:`FRAME_LINE`: the normalised ID, the
+hub's receive time, the data as contiguous upper-case hex).
+
+Anything else (and any line longer than :data:`MAX_LINE` bytes) is malformed: :func:`parse_command`
+returns None for it. :func:`parse_send` is the hot path, which the server calls directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TypeAlias
+
+__all__ = ["ECHO_LINE", "FRAME_LINE", "HI_LINE", "MAX_CHANNEL_NAME", "MAX_LINE", "OK_LINE", "STAMP_FORMAT",
+           "STATE_HI", "STATE_OPEN", "STATE_RAW", "Command", "Echo", "Open", "RawFilter", "RawMode", "Send",
+           "frame_line", "parse_command", "parse_send"]
+
+MAX_LINE = 200  # bytes without '>' before a line counts as oversized
+MAX_CHANNEL_NAME = 64
+
+STATE_HI, STATE_OPEN, STATE_RAW = 0, 1, 2  # a client's state: connected, channel open, rawmode
+
+HI_LINE = b"< hi >"
+OK_LINE = b"< ok >"
+ECHO_LINE = b"< echo >"
+FRAME_LINE = b"< frame %s %s %s >"  # % (normalised ID, stamp, upper hex data)
+STAMP_FORMAT = b"%.6f"  # % time.time(): SEC.USEC
+
+_HEX = b"0123456789abcdefABCDEF"
+_DLC = {b"%d" % i: i for i in range(9)}
+
+
+def frame_line(can_id: bytes, stamp: bytes, data: bytes) -> bytes:
+    """``< frame ID SEC.USEC DATA >`` (the server's hot path formats :data:`FRAME_LINE` inline)."""
+    return FRAME_LINE % (can_id, stamp, data)
+
+
+def parse_send(parts: list[bytes]) -> tuple[bytes, int, bytes] | None:
+    """``[b"<", b"send", ID, DLC, *bytes]`` -> (normalised ID, DLC, contiguous upper hex) or None.
+
+    IDs of 1-3 hex digits are standard (<= 0x7FF), 8 digits extended (<= 0x1FFFFFFF); the DLC is
+    0..8 and must match the number of data bytes (1-2 hex digits each).
+    """
+    cid, dlc_txt = parts[2], parts[3]
+    n = len(cid)
+    dlc = _DLC.get(dlc_txt)
+    if dlc is None or len(parts) != 4 + dlc or cid.translate(None, _HEX):
+        return None
+    if n == 8:
+        if int(cid, 16) > 0x1FFFFFFF:
+            return None
+        idnorm = cid.upper()
+    elif n <= 3:
+        value = int(cid, 16)
+        if value > 0x7FF:
+            return None
+        idnorm = b"%03X" % value
+    else:
+        return None
+    data = b"".join(parts[4:])
+    if len(data) != 2 * dlc:
+        if any(len(p) > 2 for p in parts[4:]):
+            return None
+        data = b"".join(p.rjust(2, b"0") for p in parts[4:])
+    if data.translate(None, _HEX):
+        return None
+    return idnorm, dlc, data.upper()
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Send:
+    """``< send ID DLC DATA >``: a frame (normalised ID, DLC, contiguous upper hex)."""
+
+    can_id: bytes
+    dlc: int
+    data: bytes
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Open:
+    """``< open CHANNEL >``."""
+
+    channel: str
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class RawMode:
+    """``< rawmode >``."""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class RawFilter:
+    """``< rawfilter ID ... >``: the normalised IDs to receive, None = every frame."""
+
+    accept: frozenset[bytes] | None
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Echo:
+    """``< echo >``."""
+
+
+Command: TypeAlias = Send | Open | RawMode | RawFilter | Echo
+
+_RAWMODE = RawMode()
+_ECHO = Echo()
+
+
+def parse_command(parts: list[bytes], state: int) -> Command | None:
+    """One line, split on whitespace (``line.split()``, the ``>`` already cut off), in a client's
+    ``state`` -> the command, or None if it is malformed, unknown or not allowed in that state."""
+    if len(parts) < 2 or parts[0] != b"<":
+        return None
+    cmd, n = parts[1], len(parts)
+    if cmd == b"send" and n > 3 and state != STATE_HI:
+        frame = parse_send(parts)
+        return None if frame is None else Send(*frame)
+    if cmd == b"open" and n == 3 and state == STATE_HI:
+        name = parts[2]
+        if len(name) > MAX_CHANNEL_NAME or not name.isascii() or b"<" in name:
+            return None
+        return Open(name.decode("ascii"))
+    if cmd == b"rawmode" and n == 2 and state == STATE_OPEN:
+        return _RAWMODE
+    if cmd == b"rawfilter" and state == STATE_RAW:
+        accept = set()
+        for cid in parts[2:]:
+            norm = parse_send([b"<", b"send", cid, b"0"])
+            if norm is None:
+                return None
+            accept.add(norm[0])
+        return RawFilter(frozenset(accept) if accept else None)
+    if cmd == b"echo" and n == 2:
+        return _ECHO
+    return None
