@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from types import ModuleType
 
-from bus import busload, dbcgen, hub, recorder, sniffer
+from bus import busload, dbcgen, hub_cli, recorder, sniffer
 from bus.cli_common import ScenarioBus
 from bus.errors import ConfigError, exit_status
 from ecusim import analysis, compare, node_cli, params
@@ -135,7 +135,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 #: commands whose module offers add_arguments(parser) and run(args) -> int
 TOOLS: tuple[tuple[str, ModuleType, str], ...] = (
-    ("bus", hub, "run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1"),
+    ("bus", hub_cli, "run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1"),
     ("dump", sniffer, "candump-style live sniffer on any bus the factory can open"),
     ("busload", busload, "per-ID frame rates and bus load, like can-utils' canbusload"),
     ("record", recorder, "record every frame of a bus to a candump -L log"),
