@@ -4,7 +4,6 @@ printing its reports as JSON lines (e.g. to replace one node of a run with your 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from bus.errors import ConfigError
@@ -34,8 +33,3 @@ def run(args: argparse.Namespace) -> int:
     folder = Path(args.out) if args.out else sc.output_dir / f"{sc.name}-node"
     return roles.run_plant(sc, spec, codec, folder)
 
-
-if __name__ == "__main__":
-    from ecusim.cli import main  # the command line sits above this module
-
-    sys.exit(main(["node", *sys.argv[1:]]))
