@@ -58,8 +58,8 @@ class ChannelCore:
         self.id_bsm = {msg(f"V2V_BSM_{j}").frame_id: j for j in range(followers + 1)}
         self.listen = [self.id_sync, *self.id_bsm]  # the frames this node reads (bus filters)
         self.rx_ids = [msg(f"V2V_Rx_{s}_{d}").frame_id for s, d in channel.links]
-        self.bsm: dict[int, tuple[bytes, float]] = {}  # the open step's BSMs: sender -> (payload, position)
-        self.leader_next: tuple[bytes, float] | None = None
+        self.bsm: dict[int, tuple[bytes, float | None]] = {}  # the open step's BSMs: sender -> (payload, position)
+        self.leader_next: tuple[bytes, float | None] | None = None
         self.pos: list[float] = [0.0] * (followers + 1)
         self.k: int | None = None  # the step announced by SIM_Sync and not yet done
         self.ended = False
@@ -88,7 +88,7 @@ class ChannelCore:
             # Position feeds the distance-dependent loss model, from valid BSMs only
             # (a corrupted one still occupies the medium and is forwarded).
             d = self.codec.decode(frame)
-            entry = (bytes(frame.data), d.signals["Position"] if d.e2e_ok else None)
+            entry = (bytes(frame.data), float(d.signals["Position"]) if d.e2e_ok else None)
             if j == 0:
                 self.leader_next = entry  # the plant sends it just before SIM_Sync(k)
             elif self.k is not None:
@@ -118,6 +118,7 @@ class ChannelCore:
 
     def _decide(self) -> list[can.Message]:
         k, bsm, pos = self.k, self.bsm, self.pos
+        assert k is not None, "no open step"
         for j, (_, p) in bsm.items():
             if p is not None:
                 pos[j] = p  # a silent sender keeps its last known position
@@ -126,7 +127,8 @@ class ChannelCore:
         self.delay_s = plan.v2v_delay(k) if plan else 0.0
         out = [
             can.Message(arbitration_id=rx_id, data=bsm[src][0], is_extended_id=False)
-            for rx_id, (src, _), ok in zip(self.rx_ids, self.channel.links, delivered) if ok and src in bsm
+            for rx_id, (src, _), ok in zip(self.rx_ids, self.channel.links, delivered, strict=True)
+            if ok and src in bsm
         ]
         n_ok = len(out)
         out.append(self.codec.encode("CHAN_Done", {"Step": k, "Delivered": min(n_ok, 255),

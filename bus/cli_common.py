@@ -136,7 +136,7 @@ class StopSignals:
     def __init__(self) -> None:
         self.event = threading.Event()
         self.signum: int | None = None
-        self._old: dict[int, object] = {}
+        self._old: dict[int, signal.Handlers | Callable[[int, FrameType | None], Any] | int | None] = {}
 
     def _handler(self, signum: int, frame: FrameType | None) -> None:
         self.signum = signum

@@ -112,7 +112,7 @@ class FrameParser:
         out: list[can.Message] = []
         append = out.append
         last, stamp = None, 0.0
-        for cid, ts, data in zip(parts[2::5], parts[3::5], parts[4::5]):
+        for cid, ts, data in zip(parts[2::5], parts[3::5], parts[4::5], strict=True):
             if ts != last:
                 stamp, last = float(ts), ts
             key = ids.get(cid)
@@ -212,7 +212,7 @@ def _handshake(sock: socket.socket, channel: str, deadline: float) -> bytes:
             sock.settimeout(remaining)
             try:
                 data = sock.recv(4096)
-            except socket.timeout:
+            except TimeoutError:
                 raise _HandshakeError(f"timed out waiting for '{want}'") from None
             if not data:
                 raise _HandshakeError(f"connection closed before '{want}'")

@@ -3,8 +3,8 @@
 On ``SIM_Sync(k)`` the ECU takes the radar and ego frames of step k and the V2V
 frames the channel delivered for step k-1 (DESIGN section 3): a V2V frame
 counts (alpha or beta = 1) only if its E2E CRC is valid and its alive counter
-is (k-1) mod 16 (lockstep; the timing strategy, :mod:`bus.timing`, says what is fresh).  It runs the ECU application (:class:`ecu.logic.EcuLogic`:
-the controller and its fail-safe rules) and answers with its BSM, its
+is (k-1) mod 16 (lockstep; the timing strategy, :mod:`bus.timing`, says what
+is fresh).  It runs the ECU application (:class:`ecu.logic.EcuLogic`: the controller and its fail-safe rules) and answers with its BSM, its
 acceleration command and its status, in that order (the BSMs are on the
 critical path through the channel emulator).  Frame faults of the run's fault
 plan act on what it sends.
@@ -25,6 +25,9 @@ from ecu.controller import ControllerParams
 from ecu.logic import EcuLogic, FailSafeParams
 
 log = logging.getLogger(__name__)
+
+LOCKSTEP = Lockstep()
+DEFAULT_FAILSAFE = FailSafeParams()
 
 
 class EcuFaults(Protocol):
@@ -48,8 +51,8 @@ class _Rx:
 class EcuCore:
     """Follower ``vehicle``'s ECU: decodes its frames by DBC name, runs the controller."""
 
-    def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, timing: Timing = Lockstep(),
-                 failsafe: FailSafeParams = FailSafeParams(), plan: EcuFaults | None = None) -> None:
+    def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, timing: Timing = LOCKSTEP,
+                 failsafe: FailSafeParams = DEFAULT_FAILSAFE, plan: EcuFaults | None = None) -> None:
         """``timing`` says which V2V frames are fresh; ``plan``: the run's fault plan (frame faults
         on this ECU's frames)."""
         self.codec = codec
@@ -93,7 +96,7 @@ class EcuCore:
             self.ego = self.codec.decode(frame).signals
         elif fid in self.id_rx:
             d = self.codec.decode(frame)
-            self.deliver(self.id_rx[fid], d.signals["Accel"], d.counter, bool(d.e2e_ok), frame.timestamp)
+            self.deliver(self.id_rx[fid], float(d.signals["Accel"]), d.counter, bool(d.e2e_ok), frame.timestamp)
         elif fid == self.id_sync:
             k = self.codec.decode(frame).signals["Step"]
             self.sync_stamp = frame.timestamp
@@ -151,5 +154,6 @@ class EcuCore:
             return []  # a step it slept through: the plant has moved on
         plan = self.plan
         if plan:
-            frames = [x for x in (plan.tx(bsm, k, frames[0]), plan.tx(cmd, k, frames[1])) if x is not None] + [frames[2]]
+            sent = (plan.tx(bsm, k, frames[0]), plan.tx(cmd, k, frames[1]))
+            frames = [x for x in sent if x is not None] + [frames[2]]
         return frames

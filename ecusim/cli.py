@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 from bus import busload, dbcgen, hub_cli, recorder, sniffer
 from bus.cli_common import ScenarioBus
@@ -104,7 +105,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     sup = Supervisor(sc, codec, folder, live=live, figures=not args.no_figures, timeout_s=args.timeout)
     status, reason = sup.run()
     print(f"run folder: {folder}")
-    s = sup.summary
+    s: dict[str, Any] = sup.summary
     if status == 0 and "vehicles" in s:
         print(_headline(s))
         bus = s.get("bus", {}).get("channels", {})

@@ -39,9 +39,12 @@ class Display:
                   f"{self.frames} frames", Text(load, style="red" if (self.load or 0) > 80 else ""))
         modes = Text("modes ")
         for i, m in enumerate(p.get("modes", []), start=1):
-            mode = Mode(m) if m in (0, 1, 2, 3) else None
-            name = MODE_NAMES.get(m, "?") if mode is None else mode.name
-            modes.append(f"{i}:{name} ", style=self.COLORS.get(mode, "bold magenta" if name == "FAULT" else "white"))
+            if m in (0, 1, 2, 3):
+                mode = Mode(m)
+                modes.append(f"{i}:{mode.name} ", style=self.COLORS[mode])
+            else:
+                name = MODE_NAMES.get(m, "?")
+                modes.append(f"{i}:{name} ", style="bold magenta" if name == "FAULT" else "white")
         t.add_row(modes)
         return t
 

@@ -52,7 +52,9 @@ class FrameEngine:
         self.ctrl, self.failsafe = params.controller_params(sc), params.ecu_failsafe(sc)
         self.stepper = PlantStepper(codec, params.plant_params(sc), self.plan, self.timing)
         self.channel = ChannelCore(codec, params.channel(sc), n, self.plan)
-        self.ecus = [self.channel] + [self.new_ecu(i) for i in range(1, n + 1)]  # index 0: the channel
+        self.ecus: dict[int, EcuCore] = {i: self.new_ecu(i) for i in range(1, n + 1)}
+        #: every node but the plant, as the bus addresses them: 0 = the channel, i = ECU i
+        self.nodes: list[Node] = [self.channel, *self.ecus.values()]
         self.state = ["up"] * (n + 1)  # per node: up, off or hung (index 0: the channel)
         self.held: list[list[can.Message]] = [[] for _ in range(n + 1)]  # frames queued for a hung ECU
         self._route()
@@ -64,7 +66,7 @@ class FrameEngine:
     def _route(self) -> None:
         """Which nodes read each ID (the filters each node sets on its bus)."""
         self.readers: dict[int, list[int]] = {}
-        for j, node in enumerate(self.ecus):
+        for j, node in enumerate(self.nodes):
             for fid in node.listen:
                 self.readers.setdefault(fid, []).append(j)
         self.plant_reads = set(self.stepper.listen)
@@ -100,7 +102,7 @@ class FrameEngine:
         for i in range(1, self.n + 1):
             state, before = plan.ecu_state(i, k), self.state[i]
             if plan.ecu_restarts(i, k):
-                self.ecus[i] = self.new_ecu(i)  # a new process: nothing of the old one survives
+                self.ecus[i] = self.nodes[i] = self.new_ecu(i)  # a new process: nothing of the old one survives
             elif state == "off" and before != "off":
                 self.ecus[i].bus_off()  # killed or cut off: what it had received is gone
             self.state[i] = state
@@ -113,7 +115,7 @@ class FrameEngine:
 
     def step(self) -> None:
         """Step k: the plant's frames, every answer in bus order, then the plant integrates."""
-        k, stepper, ecus, state, readers = self.k, self.stepper, self.ecus, self.state, self.readers
+        k, stepper, nodes, state, readers = self.k, self.stepper, self.nodes, self.state, self.readers
         self.process_faults(k)
         plant_reads = self.plant_reads
         queue: deque[tuple[int, can.Message]] = deque((-1, f) for f in stepper.begin())
@@ -128,7 +130,7 @@ class FrameEngine:
                     continue
                 s = state[j]
                 if s == "up":
-                    queue.extend((j, f) for f in ecus[j].handle(frame))
+                    queue.extend((j, f) for f in nodes[j].handle(frame))
                 elif s == "hung":
                     self.held[j].append(frame)
         if not stepper.complete:

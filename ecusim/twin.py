@@ -76,7 +76,7 @@ class Twin:
     def _to_cores(self, k: int) -> None:
         """Hand the V2V frames of fast step k-1 to the ECU cores, as the channel would have sent them."""
         counter = (k - 1) % COUNTER_MODULO
-        for i, core in enumerate(self.engine.ecus[1:], start=1):
+        for i, core in self.engine.ecus.items():
             for hop in (1, 2):
                 acc = self.rx[i][hop]
                 if acc is not None:
@@ -85,7 +85,7 @@ class Twin:
 
     def _from_cores(self) -> None:
         """Take over the V2V frames the ECU cores received in the frame engine's last step."""
-        for i, core in enumerate(self.engine.ecus[1:], start=1):
+        for i, core in self.engine.ecus.items():
             got = core.taken()
             self.rx[i][1], self.rx[i][2] = got.get(1), got.get(2)
 

@@ -21,7 +21,6 @@ in ``PLANT_CmdMonitor``.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -36,6 +35,8 @@ from plant.fallback import OK, CommandMonitor, MonitorParams
 from plant.record import Recording, StepRecord
 
 log = logging.getLogger(__name__)
+
+LOCKSTEP = Lockstep()
 
 
 class PlantFaults(Protocol):
@@ -74,7 +75,7 @@ class PlantParams:
 
     x0: tuple[float, ...]  # initial front-bumper positions, leader first
     v0: tuple[float, ...]
-    leader_u: Sequence[float]  # u0(k) of the leader replay, at least ``steps`` values
+    leader_u: tuple[float, ...]  # u0(k) of the leader replay, at least ``steps`` values
     T: float
     vehicle_length: float
     steps: int
@@ -87,7 +88,7 @@ class PlantParams:
 
 class PlantStepper:
     def __init__(self, codec: Codec, params: PlantParams, plan: PlantFaults | None = None,
-                 timing: Timing = Lockstep()) -> None:
+                 timing: Timing = LOCKSTEP) -> None:
         self.codec, self.params, self.timing = codec, params, timing
         self.plan = plan
         self.T = T = params.T
@@ -140,11 +141,10 @@ class PlantStepper:
     def readings(self) -> tuple[list[tuple[float, float, int]], float]:
         """Step k's radar of every follower after the sensor faults, and the leader's u0(k)."""
         k, c, plan = self.core.k, self.core, self.plan
-        radars = c.radars()
         if plan:
-            radars = [plan.radar(i, k, gap, rate) for i, (gap, rate) in enumerate(radars, start=1)]
-            return radars, c.leader_command()
-        return [(gap, rate, 1) for gap, rate in radars], c.leader_command()
+            return [plan.radar(i, k, gap, rate) for i, (gap, rate) in enumerate(c.radars(), start=1)], \
+                c.leader_command()
+        return [(gap, rate, 1) for gap, rate in c.radars()], c.leader_command()
 
     def applied_before(self, i: int) -> float:
         """The acceleration applied to follower i over step k-1 (PLANT_Ego_i.Accel)."""
@@ -183,7 +183,7 @@ class PlantStepper:
             return
         if fid in self.id_cmd:
             d = self.codec.decode(frame)
-            self.take_command(self.id_cmd[fid], d.signals["AccelCmd"], bool(d.e2e_ok), d.counter)
+            self.take_command(self.id_cmd[fid], float(d.signals["AccelCmd"]), bool(d.e2e_ok), d.counter)
         elif fid in self.id_status:
             self.take_status(self.id_status[fid], self.codec.decode(frame).signals)
         elif fid in self.id_rx:
