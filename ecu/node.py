@@ -4,9 +4,9 @@ On ``SIM_Sync(k)`` the ECU takes the radar and ego frames of step k and the V2V
 frames the channel delivered for step k-1 (DESIGN section 3): a V2V frame
 counts (alpha or beta = 1) only if its E2E CRC is valid and its alive counter
 is (k-1) mod 16 (lockstep; the timing strategy, :mod:`bus.timing`, says what
-is fresh).  It runs the ECU application (:class:`ecu.logic.EcuLogic`: the controller and its fail-safe rules) and answers with its BSM, its
-acceleration command and its status, in that order (the BSMs are on the
-critical path through the channel emulator).  Frame faults of the run's fault
+is fresh).  It runs the ECU application (:class:`ecu.logic.EcuLogic`: the controller
+and its fail-safe rules) and answers with its BSM, its acceleration command and its
+status, in that order (the BSMs are on the critical path through the channel emulator).  Frame faults of the run's fault
 plan act on what it sends.
 """
 
