@@ -81,7 +81,7 @@ def cmd_twin(args: argparse.Namespace, note: str | None = None) -> int:
     folder = _run_folder(sc, args.out)
     s = write_run(result, folder, extra={"engine": "twin"})
     if not args.no_figures:
-        from ecusim.figures import write_figures  # matplotlib: an optional heavy import
+        from ecusim.figures import write_figures  # noqa: PLC0415 - matplotlib, an optional heavy import
 
         write_figures(result, folder)
     print(f"run folder: {folder}")

@@ -246,7 +246,7 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
                                "late_commands": stepper.late_cmds}
         summary = write_run(result, folder, extra=extra)
         if figures and len(result.t):
-            from ecusim.figures import write_figures  # matplotlib: optional heavy import
+            from ecusim.figures import write_figures  # noqa: PLC0415 - matplotlib, an optional heavy import
 
             write_figures(result, folder)
         report("done", node="plant", status=status, error=error, folder=str(folder), summary=summary)

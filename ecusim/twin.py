@@ -1,7 +1,7 @@
 """The twin: the whole platoon in one process, fast (DESIGN section 7).
 
-The twin holds the in-process frame engine (:class:`ecusim.engine.FrameEngine`: the real
-plant, channel and ECU cores on real frames) and runs on it every step a fault acts on (or
+The twin is the in-process frame engine (:class:`ecusim.engine.FrameEngine`: the real
+plant, channel and ECU cores on real frames), which runs every step a fault acts on (or
 acted on the step before).  The other steps, the fault-free ones, run on a fast path over
 the same core objects without building frames: the plant's state and recording
 (:class:`plant.node.PlantStepper`), each ECU's application (:class:`ecu.logic.EcuLogic`), the
@@ -29,25 +29,22 @@ from bus.protocol import COUNTER_MODULO
 from ecusim.engine import FrameEngine, Progress
 from ecusim.faults import FaultPlan
 from ecusim.result import RunResult
-from ecusim.scenario import FaultConfig, Scenario
+from ecusim.scenario import Scenario
 
 
-class Twin:
+class Twin(FrameEngine):
     """Scenario ``sc`` stepped in one process; :meth:`step_to` and :meth:`inject` let a test drive it."""
 
     def __init__(self, sc: Scenario, codec: Codec | None = None, plan: FaultPlan | None = None) -> None:
-        self.sc = sc
-        self.engine = eng = FrameEngine(sc, codec, plan)
-        self.codec, self.plan, self.n = eng.codec, eng.plan, eng.n
-        self.steps = eng.steps
+        super().__init__(sc, codec, plan)
         # The bus quantisation of every signal that crosses it (scales are per signal
         # name and identical for every vehicle, so vehicle 1's messages stand for all).
-        q = eng.codec.quantizer
+        q = self.codec.quantizer
         self.q_range, self.q_rate = q("PLANT_Radar_1", "Range"), q("PLANT_Radar_1", "RangeRate")
         self.q_pos, self.q_speed = q("PLANT_Ego_1", "Position"), q("PLANT_Ego_1", "Speed")
         self.q_bsm_pos, self.q_bsm_acc = q("V2V_BSM_0", "Position"), q("V2V_BSM_0", "Accel")
         n = self.n
-        self.links = eng.channel.channel.links
+        self.links = self.channel.channel.links
         # (dst, hop) of every link, hop 1 = from i-1, 2 = from i-2
         self.link_rx = [(dst, dst - src) for src, dst in self.links]
         #: the fast path's V2V receive buffers, rx[dst][hop] (None: not delivered last step);
@@ -57,18 +54,6 @@ class Twin:
         self.fast_last = True  # the last step ran on the fast path (step 0: nothing received yet)
         self.wall = 0.0
 
-    @property
-    def k(self) -> int:
-        return self.engine.k
-
-    @property
-    def done(self) -> bool:
-        return self.engine.done
-
-    def inject(self, fault: FaultConfig | dict) -> dict:
-        """Add a fault; without a start it begins with the next step. Returns its description."""
-        return self.engine.inject(fault)
-
     def _fault_free(self, k: int) -> bool:
         plan = self.plan
         return not plan or not (plan.on(k) or (k > 0 and plan.on(k - 1)))
@@ -76,7 +61,7 @@ class Twin:
     def _to_cores(self, k: int) -> None:
         """Hand the V2V frames of fast step k-1 to the ECU cores, as the channel would have sent them."""
         counter = (k - 1) % COUNTER_MODULO
-        for i, core in self.engine.ecus.items():
+        for i, core in self.ecus.items():
             for hop in (1, 2):
                 acc = self.rx[i][hop]
                 if acc is not None:
@@ -85,14 +70,13 @@ class Twin:
 
     def _from_cores(self) -> None:
         """Take over the V2V frames the ECU cores received in the frame engine's last step."""
-        for i, core in self.engine.ecus.items():
+        for i, core in self.ecus.items():
             got = core.taken()
             self.rx[i][1], self.rx[i][2] = got.get(1), got.get(2)
 
     def step_to(self, k_end: int, progress: Progress | None = None) -> None:
         """Run steps self.k .. k_end-1."""
         k_end = min(k_end, self.steps)
-        eng = self.engine
         t0 = time.perf_counter()
         while self.k < k_end:
             k = self.k
@@ -105,15 +89,14 @@ class Twin:
                 if self.fast_last and k > 0:
                     self._to_cores(k)
                 self.fast_last = False
-                eng.step()
+                self.step()
             if progress is not None and (self.k % 100 == 0 or self.k == self.steps):
                 progress(self.k, self.steps)
         self.wall += time.perf_counter() - t0
 
     def _fast_step(self, k: int) -> None:
         """Step k without a fault at k or k-1: the data flow of the frame engine on values."""
-        eng = self.engine
-        st, chan = eng.stepper, eng.channel
+        st, chan = self.stepper, self.channel
         plant, rec = st.core, st.record
         q_range, q_rate, q_pos, q_speed = self.q_range, self.q_rate, self.q_pos, self.q_speed
         q_bsm_pos, q_bsm_acc = self.q_bsm_pos, self.q_bsm_acc
@@ -125,7 +108,7 @@ class Twin:
         a_prev = rec.A[k - 1] if k else None
         M, AL, BE, F = rec.M[k], rec.AL[k], rec.BE[k], rec.F[k]
         u = st.u
-        ecus = eng.ecus
+        ecus = self.ecus
         for i, (gap, rate) in enumerate(plant.radars(), start=1):
             r = rx[i]
             # the applied acceleration is the command sent (every command is applied)
@@ -144,8 +127,8 @@ class Twin:
             rx[dst][hop] = bsm_acc[src] if ok else None
         st.finish()
 
-    def result(self) -> RunResult:
-        return self.engine.result(self.wall)
+    def result(self, wall_time_s: float | None = None) -> RunResult:
+        return super().result(self.wall if wall_time_s is None else wall_time_s)
 
 
 def run_twin(sc: Scenario, codec: Codec | None = None, progress: Progress | None = None) -> RunResult:

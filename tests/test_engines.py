@@ -94,7 +94,7 @@ def test_twin_equals_frame_engine_for_every_fault_kind(fault):
     assert (trajectory_csv(clean) != trajectory_csv(reference) or clean.events != reference.events
             or not (clean.delivered == reference.delivered).all())
     # ... and the twin ran the faulty steps on the frame engine, the others on its fast path
-    assert 0 < twin.engine.frames < engine.frames
+    assert 0 < twin.frames < engine.frames
 
 
 def test_injected_fault_equal_in_both_engines():
