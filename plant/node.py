@@ -36,6 +36,8 @@ from plant.record import Recording, StepRecord
 
 log = logging.getLogger(__name__)
 
+NAN = float("nan")
+
 LOCKSTEP = Lockstep()
 
 
@@ -276,8 +278,9 @@ class PlantStepper:
                         "RejectedCmds": min(self.crc_rejects[j], 255), "Applied": applied[j],
                         "Step": k & STEP_LOW_MASK}))
                     self.crc_rejects[j] = 0
-        rec.A[k, 0] = c.leader_command()
+        rec.A[k, 0] = rec.U[k, 0] = c.leader_command()
         rec.A[k, 1:] = applied
+        rec.U[k, 1:] = [NAN if ui is None else ui for ui in self.u]
         c.advance(applied)
         self._reset_step()
 

@@ -22,6 +22,7 @@ class Recording:
     x: np.ndarray  # (K, N+1) state at step k
     v: np.ndarray
     a: np.ndarray  # acceleration applied over step k (the command as received, or the fallback's)
+    u: np.ndarray  # the command received for step k and applied, NaN where there was none (the fallback's a)
     mode: np.ndarray  # int, Mode value, FAULT, NO_STATUS; LEADER_MODE for the leader
     alpha: np.ndarray
     beta: np.ndarray
@@ -43,6 +44,7 @@ class StepRecord:
         self.X = np.empty((K, n + 1))
         self.V = np.empty((K, n + 1))
         self.A = np.empty((K, n + 1))
+        self.U = np.empty((K, n + 1))
         self.M = np.full((K, n + 1), LEADER_MODE, dtype=np.int8)
         self.AL = np.zeros((K, n + 1), dtype=np.int8)
         self.BE = np.zeros((K, n + 1), dtype=np.int8)
@@ -56,7 +58,7 @@ class StepRecord:
         M, F, T = self.M[:K], self.F[:K], self.T
         ev = mode_switch_events(M, T) + flag_events(F, T) + self.events + list(events or [])
         ev.sort(key=lambda e: e["step"])
-        return Recording(t=np.arange(K) * T, x=self.X[:K], v=self.V[:K], a=self.A[:K], mode=M,
+        return Recording(t=np.arange(K) * T, x=self.X[:K], v=self.V[:K], a=self.A[:K], u=self.U[:K], mode=M,
                          alpha=self.AL[:K], beta=self.BE[:K], links=list(self.links), delivered=self.D[:K],
                          events=ev, wall_time_s=wall_time_s, flags=F, counters=dict(counters or {}))
 
