@@ -21,10 +21,23 @@ from typing import TextIO
 import can
 
 from bus.cli_common import (
-    DEFAULT_DBC, ToolError, add_bus_arguments, bus_config, channel_name, describe, report_error, run_on_bus,
+    DEFAULT_DBC,
+    ToolError,
+    add_bus_arguments,
+    bus_config,
+    channel_name,
+    describe,
+    report_error,
+    run_on_bus,
 )
 from bus.stats import (
-    DEFAULT_BITRATE, DEFAULT_THRESHOLD, STUFFING_LABEL, STUFFING_MODES, BusStats, Snapshot, dbc_bitrate,
+    DEFAULT_BITRATE,
+    DEFAULT_THRESHOLD,
+    STUFFING_LABEL,
+    STUFFING_MODES,
+    BusStats,
+    Snapshot,
+    dbc_bitrate,
 )
 
 TOOL = "busload"

@@ -12,15 +12,17 @@ message's ``E2EDataID`` attribute.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import cast
 
 import can
 import cantools
-from crccheck.crc import Crc8Autosar
 from cantools.database.can import Database, Message
 from cantools.database.conversion import LinearConversion
+from cantools.typechecking import SignalValueType
+from crccheck.crc import Crc8Autosar
 
 from bus.errors import CodecError, E2EError, UnknownMessage
 from bus.protocol import E2E_PROFILE
@@ -46,27 +48,39 @@ def profile2_crc(payload: bytes, data_id: int) -> int:
     return t[r ^ data_id] ^ 0xFF
 
 
+# signal values as Codec.decode returns them (choice names as plain strings)
+_Signals = dict[str, float | int | str]
+
+
 @dataclass(frozen=True)
 class Decoded:
     name: str
-    signals: dict[str, float | int | str]
+    signals: _Signals
     counter: int | None  # the Counter signal, None if the message has none
     e2e_ok: bool | None  # None = message not E2E protected
 
 
-def _attribute(message: Message, name: str):
+# Message.decode(message, data, decode_choices, scaling) as Codec.decode calls it: a non-container message
+# decodes to a dict (the declared result's other member is for decode_containers=True), of numbers without
+# decode_choices.  Typed once here, not with a cast per frame: decode is on every node's hot path.
+_decode_numbers = cast("Callable[[Message, bytes, bool, bool], _Signals]", Message.decode)
+_decode_choices = cast("Callable[[Message, bytes, bool, bool], dict[str, SignalValueType]]", Message.decode)
+
+
+def _attribute(message: Message, name: str) -> str | int | float | None:
     """A message's DBC attribute value, else the definition's default, else None."""
     dbc = message.dbc
     if dbc is None:
         return None
     attr = dbc.attributes.get(name)
+    value: str | int | float | None
     if attr is not None:
         definition, value = attr.definition, attr.value
     else:
-        definition = dbc.attribute_definitions.get(name)
-        if definition is None:
+        default = dbc.attribute_definitions.get(name)
+        if default is None:
             return None
-        value = definition.default_value
+        definition, value = default, default.default_value
     if definition.type_name == "ENUM" and isinstance(value, int):
         return definition.choices[value]  # DBC stores enum attributes as the choice index
     return value
@@ -83,12 +97,15 @@ class Codec:
                 names = {s.name for s in m.signals}
                 if m.length < 2 or CRC not in names or COUNTER not in names:
                     raise CodecError(f"{m.name}: E2E protected but lacks CRC/Counter or is shorter than 2 bytes")
-                self._data_ids[m.name] = int(_attribute(m, "E2EDataID"))
+                data_id = _attribute(m, "E2EDataID")
+                if data_id is None:  # no value and no definition with a default
+                    raise CodecError(f"{m.name}: E2E protected but has no E2EDataID attribute")
+                self._data_ids[m.name] = int(data_id)
             else:
                 self._data_ids[m.name] = None
 
     @classmethod
-    def load(cls, path: str | Path) -> "Codec":
+    def load(cls, path: str | Path) -> Codec:
         path = Path(path)
         try:
             db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
@@ -97,7 +114,8 @@ class Codec:
         except Exception as exc:  # cantools raises several parse/consistency error types
             detail = " ".join(str(exc).split())[:200]
             raise CodecError(f"cannot load DBC file {path}: {type(exc).__name__}: {detail}") from None
-        return cls(db)
+        # database_format="dbc" always gives a CAN database (the union covers the diagnostics formats)
+        return cls(cast(Database, db))
 
     # ---- look-ups -------------------------------------------------------
 
@@ -168,9 +186,9 @@ class Codec:
         data = bytes(msg.data)
         if len(data) != message.length:
             raise CodecError(f"{message.name}: expected {message.length} data bytes, got {len(data)}")
-        raw = message.decode(data, decode_choices=decode_choices, scaling=True)
-        signals = {k: (str(v) if not isinstance(v, (int, float)) else v) for k, v in raw.items()} \
-            if decode_choices else raw
+        signals: _Signals = {k: (str(v) if not isinstance(v, (int, float)) else v)
+                             for k, v in _decode_choices(message, data, True, True).items()} \
+            if decode_choices else _decode_numbers(message, data, False, True)
         data_id = self._data_ids[message.name]
         e2e_ok = None if data_id is None else profile2_crc(data, data_id) == data[0]
         counter = signals.get(COUNTER)
@@ -193,14 +211,16 @@ class Codec:
             # cantools' LinearConversion arithmetic, inlined: this is the twin's hot path.
             scale, offset = conv.scale, conv.offset
 
-            def q(value: float) -> float:
+            def q_linear(value: float) -> float:
                 if value != value:
                     raise CodecError(f"{name}.{signal}: NaN cannot be encoded")
                 value = lo if value < lo else hi if value > hi else value
                 return round((value - offset) / scale) * scale + offset
 
-            return q
-        to_raw, to_scaled = conv.numeric_scaled_to_raw, conv.raw_to_scaled
+            return q_linear
+        to_raw = conv.numeric_scaled_to_raw
+        # raw_to_scaled(raw, decode_choices=False) gives a number (choice names only with decode_choices)
+        to_scaled = cast("Callable[[float, bool], float]", conv.raw_to_scaled)
 
         def q(value: float) -> float:
             if value != value:
@@ -211,7 +231,7 @@ class Codec:
         return q
 
 
-def _saturate(value, lo, hi, message: str, signal: str):
+def _saturate(value: float | str, lo: float | None, hi: float | None, message: str, signal: str) -> float | str:
     if isinstance(value, str):
         return value  # a choice name; cantools validates it
     if value != value:

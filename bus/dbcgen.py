@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import argparse
 from collections import OrderedDict
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import cantools
 from cantools.database.can import Database, Message, Node, Signal
@@ -29,6 +29,7 @@ from cantools.database.can.formats.dbc import DbcSpecifics
 from cantools.database.can.formats.dbc.dbc_attribute import DbcAttribute
 from cantools.database.can.formats.dbc.dbc_attribute_definition import DbcAttributeDefinition
 from cantools.database.conversion import BaseConversion
+from cantools.typechecking import Choices
 
 from bus.protocol import (
     BITRATE,
@@ -86,14 +87,17 @@ def _sig(name: str, start: int, length: int, *, signed: bool = False, scale: flo
          choices: dict[int, str] | None = None) -> Signal:
     """An Intel signal whose [minimum, maximum] is the full raw range, scaled."""
     lo_raw, hi_raw = (-(1 << (length - 1)), (1 << (length - 1)) - 1) if signed else (0, (1 << length) - 1)
+    lo: float
+    hi: float
     if scale == 1:
         scale, lo, hi = 1, lo_raw, hi_raw
     else:
         # round() so that e.g. -32768 * 0.001 is written as -32.768, not -32.768000000000001
         lo, hi = round(lo_raw * scale, 9), round(hi_raw * scale, 9)
+    table: Choices | None = None if choices is None else OrderedDict(choices)  # the type cantools declares
     return Signal(
         name=name, start=start, length=length, byte_order="little_endian", is_signed=signed,
-        conversion=BaseConversion.factory(scale=scale, offset=0, choices=choices),
+        conversion=BaseConversion.factory(scale=scale, offset=0, choices=table),
         minimum=lo, maximum=hi, unit=unit, receivers=list(receivers), comment=comment,
     )
 

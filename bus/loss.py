@@ -29,6 +29,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -168,7 +169,7 @@ class Bernoulli(LossModel):
         return f"Bernoulli(loss_1hop={self.loss_1hop}, loss_2hop={self.loss_2hop})"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _inv_factorials(m: int) -> tuple[np.ndarray, ...]:
     # 1/i! as 0-d arrays: array-with-0-d-array ufuncs are faster than array-with-float ones
     return tuple(np.array(1.0 / math.factorial(i)) for i in range(m))
@@ -338,7 +339,12 @@ class Trace(LossModel):
     """
 
     def __init__(self, trace: Mapping[tuple[int, int, int], bool] | Iterable, default: bool = True):
-        rows = trace.items() if isinstance(trace, Mapping) else ((r[:3], r[3]) for r in trace)
+        rows: Iterable[tuple[Any, Any]]
+        if isinstance(trace, Mapping):
+            rows = trace.items()
+        else:
+            table: Iterable[Any] = trace  # mypy keeps the Mapping member in this branch; these are rows
+            rows = ((r[:3], r[3]) for r in table)
         self.default = bool(default)
         self._by_step: dict[int, dict[Link, bool]] = {}
         for key, ok in rows:
@@ -350,7 +356,7 @@ class Trace(LossModel):
     @classmethod
     def from_decisions(
         cls, links: Sequence[Link], decisions, start_step: int = 0
-    ) -> "Trace":
+    ) -> Trace:
         """Trace from a (steps x links) bool array, row r being step ``start_step + r``."""
         dec = np.asarray(decisions, dtype=bool)
         if dec.ndim != 2 or dec.shape[1] != len(links):
@@ -438,7 +444,7 @@ class Channel:
             if not isinstance(o, Outage):
                 raise ValueError(f"outages must contain Outage objects, got {o!r}")
         self._outage_masks = [
-            (o.start_step, o.end_step, np.array([o.matches(l) for l in links], dtype=bool))
+            (o.start_step, o.end_step, np.array([o.matches(link) for link in links], dtype=bool))
             for o in self.outages
         ]
         self._steps = 0
@@ -470,5 +476,5 @@ class Channel:
         """Empirical delivery ratio per link (NaN before the first step)."""
         n = self._steps
         return {
-            link: (float(k) / n if n else math.nan) for link, k in zip(self.links, self.delivered)
+            link: (float(k) / n if n else math.nan) for link, k in zip(self.links, self.delivered, strict=True)
         }

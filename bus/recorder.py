@@ -25,8 +25,18 @@ from pathlib import Path
 import can
 
 from bus.cli_common import (
-    StopSignals, ToolError, add_bus_arguments, banner, bus_config, bus_lost_types, channel_name, describe, one_line,
-    open_bus, report_error, shutdown_quietly,
+    StopSignals,
+    ToolError,
+    add_bus_arguments,
+    banner,
+    bus_config,
+    bus_lost_types,
+    channel_name,
+    describe,
+    one_line,
+    open_bus,
+    report_error,
+    shutdown_quietly,
 )
 
 TOOL = "record"
@@ -97,7 +107,7 @@ class Recorder:
             self.writer.file.flush()
             self.writer.stop()
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -44,15 +44,27 @@ import re
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import can
 
 from bus.cli_common import (
-    DEFAULT_DBC, ToolError, add_bus_arguments, bus_config, channel_name, describe, one_line, report_error, run_on_bus,
+    DEFAULT_DBC,
+    ToolError,
+    add_bus_arguments,
+    bus_config,
+    channel_name,
+    describe,
+    one_line,
+    report_error,
+    run_on_bus,
 )
+
+if TYPE_CHECKING:  # bus.codec (cantools) is imported only when a DBC is needed
+    from bus.codec import Codec
 
 TOOL = "dump"
 
@@ -84,7 +96,7 @@ class IdFilter:
         self.join = join
 
     @classmethod
-    def parse(cls, specs: Iterable[str]) -> "IdFilter":
+    def parse(cls, specs: Iterable[str]) -> IdFilter:
         filters, join = [], False
         for spec in specs:
             for item in spec.split(","):
@@ -237,7 +249,7 @@ def _decimals(scale: float) -> int:
 class Decoder:
     """``:: NAME(Signal: value unit, ...) E2E ok`` through bus/codec.py."""
 
-    def __init__(self, codec) -> None:
+    def __init__(self, codec: Codec) -> None:
         self.codec = codec
         self._layout: dict[str, list[tuple[str, int | None, str]]] = {}
         for m in codec.db.messages:
@@ -304,7 +316,7 @@ class Sniffer:
         return True
 
     def line(self, msg: can.Message) -> str:
-        if self.log_format:
+        if self.format is None:  # log_format
             return log_line(msg, self.channel)
         text = self.format(msg, self.channel)
         if self.decoder is not None and not msg.is_error_frame:
@@ -359,7 +371,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
 
 
-def load_codec(path: str | Path):
+def load_codec(path: str | Path) -> Codec:
     from bus.codec import Codec, CodecError
 
     try:
@@ -378,11 +390,13 @@ def run(args: argparse.Namespace) -> int:
             raise ToolError("--decode cannot be combined with -L (the log format must stay machine-readable)")
         cfg, scenario = bus_config(args)
         id_filter = IdFilter.parse(args.filter)
-        codec = None
+        selected, decoder = None, None
         if args.decode or args.message or args.vehicle:
             codec = load_codec(args.dbc or (scenario.dbc if scenario is not None else DEFAULT_DBC))
-        selected = select_messages(codec.db, args.message, args.vehicle) if (args.message or args.vehicle) else None
-        decoder = Decoder(codec) if args.decode else None
+            if args.message or args.vehicle:
+                selected = select_messages(codec.db, args.message, args.vehicle)
+            if args.decode:
+                decoder = Decoder(codec)
         def start(bus):
             sniffer = Sniffer(bus, sys.stdout, channel=channel_name(cfg), log_format=args.log_format,
                               timestamps=args.timestamps, id_filter=id_filter, selected=selected,

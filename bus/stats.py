@@ -46,9 +46,9 @@ whose load exceeds ``threshold`` (default 80 %) is flagged ``overload``;
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping
 
 import can
 
@@ -247,14 +247,15 @@ class Snapshot:
 
     def to_dict(self) -> dict:
         """JSON-able (e.g. for summary.json); IDs as hex strings."""
+        channels: dict[str, dict] = {}
         out = {"duration_s": self.duration, "bitrate": self.bitrate, "stuffing": self.stuffing,
-               "threshold_percent": self.threshold, "channels": {}}
+               "threshold_percent": self.threshold, "channels": channels}
         for name, ch in self.channels.items():
             d = asdict(ch)
             d["ids"] = [{"id": s.id_text, "name": s.name, "frames": s.frames, "bytes": s.bytes, "bits": s.bits,
                          "rate_hz": s.rate_hz, "load_percent": s.load_percent} for s in ch.ids]
             d.pop("channel")
-            out["channels"][name] = d
+            channels[name] = d
         return out
 
 
@@ -320,9 +321,10 @@ class BusStats:
                                     dlc=msg.dlc, is_remote=msg.is_remote_frame)
         else:
             key = (n, msg.is_extended_id, msg.is_remote_frame)
-            bits = self._len_cache.get(key)
-            if bits is None:
-                bits = self._len_cache[key] = frame_bits(n, msg.is_extended_id, self.stuffing)
+            cached = self._len_cache.get(key)
+            if cached is None:
+                cached = self._len_cache[key] = frame_bits(n, msg.is_extended_id, self.stuffing)
+            bits = cached
         nbytes = len(msg.data) if msg.is_fd else n
         ident = (msg.arbitration_id, bool(msg.is_extended_id))
         for counts in (self._total, self._win):
@@ -340,7 +342,7 @@ class BusStats:
                 s[2] += bits
         return bits
 
-    def add_all(self, messages: Iterable[can.Message]) -> "BusStats":
+    def add_all(self, messages: Iterable[can.Message]) -> BusStats:
         for msg in messages:
             self.add(msg)
         return self

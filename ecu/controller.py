@@ -110,10 +110,11 @@ class Controller:
         alpha, beta, mode = self.select(a_pred1 is not None, a_pred2 is not None)
         w = self._w[mode]
         # Feedforward filters F = 1/(1 + h_d s), forward Euler (eqs. 10, 20-21);
-        # without a link the input is 0 and the state decays.
+        # without a link the input is 0 and the state decays.  The inputs are alpha a_{i-1} and beta a_{i-2}
+        # with alpha, beta in {0, 1}, and 1 only for an acceleration received (select): a, else 0.
         k_ff = self._k_ff
-        self.u_ff1 += k_ff * ((alpha * a_pred1 if alpha else 0.0) - self.u_ff1)
-        self.u_ff2 += k_ff * ((beta * a_pred2 if beta else 0.0) - self.u_ff2)
+        self.u_ff1 += k_ff * ((a_pred1 if alpha and a_pred1 is not None else 0.0) - self.u_ff1)
+        self.u_ff2 += k_ff * ((a_pred2 if beta and a_pred2 is not None else 0.0) - self.u_ff2)
         u_ff = self.u_ff1 + self.u_ff2
         # Spacing error e = x_{i-1} - x_i - L - h_d v_i (eqs. 5, 18).
         e = gap + self._e_offset - h_d * v

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 from bus.protocol import EGO_HOLD, FAULT, RADAR_HOLD, TRANSFER
 from ecu.controller import Controller, ControllerParams
+
 _SAME = 0.0005  # half a step of the 0.001 m/s^2 command resolution
 
 
@@ -92,6 +93,10 @@ class EcuLogic:
             self.u_sent = u
             return EcuOutput(u, int(out.mode), out.alpha, out.beta, out.e, 0, ego[0])
         T, flags = self.T, 0
+        gap: float | None
+        rate: float | None
+        x: float | None
+        v: float | None
         # ---- sensors: fresh, dead-reckoned, or lost
         if radar is not None and radar[2]:
             gap, rate = radar[0], radar[1]
@@ -127,7 +132,7 @@ class EcuLogic:
             self.transfer = True  # our last command was not applied
         have_pred1 = a_pred1 is not None
         have_pred2 = a_pred2 is not None
-        if gap is None or v is None:
+        if gap is None or v is None or rate is None or x is None:  # rate is None only with gap, x only with v
             # FAULT: no usable range or speed; brake comfortably to standstill
             self.fault = True
             if v is None and self.ego_last is not None:

@@ -79,7 +79,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -108,7 +108,6 @@ PAPER_BOUNDARY: dict[Mode, float] = {
 PAPER_EQ = {Mode.CACC1: "(34)", Mode.CACC2: "(37)", Mode.CACC3: "(39)", Mode.ACC: "(43)"}
 
 _BOUNDARY_MATCH = 1e-4  # |numeric - paper| allowed for "agrees"
-STATE_NAMES = ("gap", "v", "u_prev", "u_ff")
 
 
 # --------------------------------------------------------------------------- string stability
@@ -148,8 +147,8 @@ def sup_ss(mode: Mode, w: float, h_d: float, omega: np.ndarray | None = None) ->
     peaks = np.nonzero((padded[1:-1] >= padded[:-2]) & (padded[1:-1] >= padded[2:]))[0]
     i = int(np.argmax(mag))
     best, at = float(mag[i]), float(grid[i])
-    for i in peaks:
-        lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, n - 1)]
+    for p in peaks.tolist():
+        lo, hi = grid[max(p - 1, 0)], grid[min(p + 1, n - 1)]
         for _ in range(3):
             if not hi > lo:
                 break
@@ -169,7 +168,7 @@ def is_string_stable(mode: Mode, w: float, h_d: float, tol: float = STRING_TOL) 
     return sup_ss(mode, w, h_d)[0] <= 1.0 + tol
 
 
-@lru_cache(maxsize=None)
+@cache
 def stability_boundary(mode: Mode, tol: float = STRING_TOL) -> float:
     """Smallest product p = w h_d above which sup|SS| <= 1 + tol (the sup depends on p only).
 
@@ -339,7 +338,8 @@ def analyze(w: Mapping[Mode, float], h_d: float, T: float) -> AnalysisResult:
     for mode in Mode:
         wm = float(w[mode])
         sup, at = sup_ss(mode, wm, h_d)
-        A = {d: state_matrix(wm, h_d, T, d) for d in ("exact", "literal")}
+        discretisations: tuple[Discretisation, ...] = ("exact", "literal")
+        A = {d: state_matrix(wm, h_d, T, d) for d in discretisations}
         match = all(np.allclose(identify_state_matrix(mode, wm, h_d, T, d), A[d], rtol=1e-9, atol=1e-9)
                     for d in A)
         rows.append(ModeAnalysis(

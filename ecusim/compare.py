@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +48,7 @@ LEVEL = 0.95
 # --------------------------------------------------------------------------- statistics
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def t_quantile(p: float, df: int) -> float:
     """Quantile of Student's t with ``df`` degrees of freedom (p in (0.5, 1)).
 
@@ -88,11 +89,11 @@ def mean_ci(values: Sequence[float], level: float = LEVEL) -> dict:
 def paired(a: Sequence[float], b: Sequence[float], level: float = LEVEL) -> dict:
     """Paired difference b - a per seed: mean_ci of it, ``significant`` (interval excludes 0)
     and ``b_lower`` (seeds where b < a)."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    d = mean_ci(b - a, level)
+    xa, xb = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    d = mean_ci(xb - xa, level)
     lo, hi = d["lo"], d["hi"]
     d["significant"] = lo is not None and (lo > 0 or hi < 0)
-    d["b_lower"] = int(np.count_nonzero(b < a))
+    d["b_lower"] = int(np.count_nonzero(xb < xa))
     return d
 
 
@@ -236,7 +237,8 @@ def twin_task(codec, task: tuple) -> dict:
     return {"key": key, "seed": seed, "windows": windows_of(r, accel_limit(codec))}
 
 
-def run_twin_tasks(tasks: list[tuple], codec, jobs: int, progress: Callable[[int, int], None] | None = None) -> list[dict]:
+def run_twin_tasks(tasks: list[tuple], codec, jobs: int,
+                   progress: Callable[[int, int], None] | None = None) -> list[dict]:
     """Every task on the twin, in ``jobs`` forked processes (1 = in this process); input order kept."""
     work = functools.partial(twin_task, codec)
     if jobs <= 1 or len(tasks) <= 1:
@@ -329,7 +331,7 @@ def lockstep_check(lock, twin, folder: Path) -> dict:
     pdr_log = np.mean(lock.delivered, axis=0) if len(lock.t) else np.zeros(len(lock.links))
     pdr_sum = np.array([link["pdr"] for link in summary["links"]], dtype=float)
     bus = summary.get("bus", {})
-    channel = next(iter(bus.get("channels", {}).values()), {})
+    channel: dict[str, Any] = next(iter(bus.get("channels", {}).values()), {})
     return {
         "trajectory_identical": (folder / "trajectory.csv").read_text() == trajectory_csv(twin),
         "delivered_identical": bool(np.array_equal(lock.delivered, twin.delivered)),
@@ -377,7 +379,7 @@ def compare_windows(a: dict, b: dict) -> dict:
     for m in METRICS:
         va, vb = np.array(a["raw"][m], dtype=float), np.array(b["raw"][m], dtype=float)
         out[m] = [paired(x, y) if not (np.isnan(x).any() or np.isnan(y).any()) else None
-                  for x, y in zip(va.T, vb.T)]
+                  for x, y in zip(va.T, vb.T, strict=True)]  # same vehicles (or links) on both sides
     return out
 
 
@@ -398,8 +400,8 @@ def sweep_levels() -> list[tuple[str, str, dict]]:
     """(family, label, channel.loss) of the loss sweep, fixed before any sweep was run: a perfect
     channel, then the distance model of the NGSIM scenarios on two axes through its default point
     (R = 40 m, 1 % interference): R = 1000 .. 15 m at 1 %, and 0 .. 10 % interference at 40 m."""
-    dist = {"model": "distance", "m": 3, "interference_range_m": 100.0}
-    levels = [("perfect", "perfect", {"model": "perfect"})]
+    dist: dict[str, Any] = {"model": "distance", "m": 3, "interference_range_m": 100.0}
+    levels: list[tuple[str, str, dict]] = [("perfect", "perfect", {"model": "perfect"})]
     for r in (1000.0, 80.0, 60.0, 40.0, 30.0, 20.0, 15.0):
         levels.append(("range", f"R={r:g} m, I=0.01", {**dist, "range_m": r, "interference": 0.01}))
     for i in (0.0, 0.02, 0.05, 0.1):
@@ -422,7 +424,8 @@ def sweep_summary(label: str, family: str, loss: dict, links, dift: list[dict], 
         "loss_2hop": float(1 - np.mean(pdr[:, hop == 2])) if (hop == 2).any() else None,
         "acc_occupancy": occ,
         "last": {k: {"dift": a["metrics"][k][-1], "fift": b["metrics"][k][-1], "diff": diff[k][-1]} for k in keys},
-        "per_vehicle": {name: {k: agg["metrics"][k] for k in keys + ("band_gain",)} for name, agg in (("dift", a), ("fift", b))},
+        "per_vehicle": {name: {k: agg["metrics"][k] for k in keys + ("band_gain",)}
+                        for name, agg in (("dift", a), ("fift", b))},
     }
 
 
@@ -527,18 +530,19 @@ def compute(cases: list[Case], seeds: list[int], codec, args: argparse.Namespace
     runner = make_runner(args, codec, runs_dir)
     _say(args, f"{len(cases)} scenario(s) x {len(seeds)} seeds on the {args.stats_engine}")
     runs = runner([(ci, s, c.scenario) for ci, c in enumerate(cases) for s in seeds])
-    entries = []
+    entries: list[dict[str, Any]] = []
     for ci, case in enumerate(cases):
         mine = [r for r in runs if r["key"] == ci]
         windows = {w: aggregate(mine, w) for w in mine[0]["windows"]}
         entries.append({"label": case.label, "file": case.file, "scenario": case.scenario.model_dump(mode="json"),
                         "lead_in_steps": lead_in_steps(case.scenario), "showcase": infos[case.label],
                         "windows": windows, "unstable_band": unstable_band(case.scenario)})
-    pairs = []
+    pairs: list[dict[str, Any]] = []
     for i, j in find_pairs([c.scenario for c in cases]):
         common = [w for w in entries[i]["windows"] if w in entries[j]["windows"]]
         pairs.append({"dift": i, "fift": j, "label": f"{cases[i].label} vs {cases[j].label}",
-                      "windows": {w: compare_windows(entries[i]["windows"][w], entries[j]["windows"][w]) for w in common}})
+                      "windows": {w: compare_windows(entries[i]["windows"][w], entries[j]["windows"][w])
+                                  for w in common}})
     results = {"seeds": seeds, "engine": args.engine, "stats_engine": args.stats_engine, "level": LEVEL,
                "t_quantile": t_quantile(0.5 + LEVEL / 2, len(seeds) - 1) if len(seeds) > 1 else None,
                "cases": entries, "pairs": pairs, "sweep": None}

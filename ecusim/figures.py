@@ -68,7 +68,8 @@ def write_figures(r: RunResult, folder: Path) -> list[Path]:
     ax.set_ylabel("follower i")
     ax.set_xlabel("t [s]")
     legend = [(m.value, m.name) for m in Mode] + [(shade, name) for shade, code, name in
-                                                  ((4, FAULT, "FAULT"), (5, NO_STATUS, "NONE")) if np.any(codes == code)]
+                                                  ((4, FAULT, "FAULT"), (5, NO_STATUS, "NONE"))
+                                                  if np.any(codes == code)]
     handles = [matplotlib.patches.Patch(color=colors(shade), label=name) for shade, name in legend]
     ax.legend(handles=handles, ncol=len(legend), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 1.25))
     fig.tight_layout()

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ecu.controller import Mode
-from ecusim.scenario import dump_scenario
 from ecu.logic import FAULT
+from ecusim.scenario import dump_scenario
 from ecusim.twin import MODE_NAMES, NO_STATUS, RunResult
 
 TRAJECTORY_COLUMNS = ("t", "vehicle", "x", "v", "a", "u", "mode", "alpha", "beta", "spacing_error", "speed_error")
@@ -19,7 +20,7 @@ def summary(r: RunResult) -> dict:
     """summary.json: per-vehicle errors, speed std, min gap, collisions, mode occupancy; per-link PDR."""
     e, dv, gap = r.spacing_error(), r.speed_error(), r.gap()
     T = r.scenario.dt
-    vehicles = []
+    vehicles: list[dict[str, Any]] = []
     for i in range(1, r.followers + 1):
         modes = r.mode[:, i]
         occupancy = {m.name: float(np.mean(modes == m)) for m in Mode}
@@ -106,7 +107,7 @@ def trajectory_csv(r: RunResult) -> str:
     a = col(r.a)
     mode = [names[m] for m in r.mode.ravel().tolist()]
     rows = zip(t, vehicle, col(r.x), col(r.v), a, a, mode, map(str, r.alpha.ravel().tolist()),
-               map(str, r.beta.ravel().tolist()), col(e), col(dv))
+               map(str, r.beta.ravel().tolist()), col(e), col(dv), strict=True)  # all (K, N+1) flattened
     return ",".join(TRAJECTORY_COLUMNS) + "\n" + "".join(",".join(row) + "\n" for row in rows)
 
 

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -69,7 +71,7 @@ def verdict(d: dict | None, a: str = "DIFT", b: str = "FIFT") -> str:
     return f"{b} lower" if d["mean"] < 0 else f"{a} lower"
 
 
-def table(header: list[str], rows: list[list[str]]) -> str:
+def table(header: list[str], rows: Sequence[Sequence[object]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     return "\n".join(lines) + "\n"
@@ -95,10 +97,10 @@ def errors_figure(r, case: dict, out: Path) -> Path:
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.2), sharex=True)
     for i in range(1, n + 1):
         c = cmap((i - 1) / max(1, n - 1))
-        for ax, data in zip(axes, (e, dv, r.a)):
+        for ax, data in zip(axes, (e, dv, r.a), strict=True):
             ax.plot(r.t, data[:, i], color=c, lw=0.6, label=f"{i}" if ax is axes[0] else None)
     for ax, label in zip(axes, ("spacing error e_i [m] (eq. 5)", "speed error v_{i-1} - v_i [m/s]",
-                                "command u_i [m/s²]")):
+                                "command u_i [m/s²]"), strict=True):
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
         _shade_lead_in(ax, r, k0)
@@ -185,16 +187,18 @@ def std_figure(groups: list[tuple[str, str, dict]], title: str, out: Path, name:
     """Figs. 5-6 style, mean and 95 % interval over seeds per follower: max |e|, std e (Fig. 5a),
     std speed error (Fig. 5b), std speed (Fig. 6); the paper's quoted values as stars."""
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.4))
-    for ax, metric in zip(axes.flat, MAIN):
+    for ax, metric in zip(axes.flat, MAIN, strict=True):
         for k, (label, policy, agg) in enumerate(groups):
-            _errorbars(ax, agg, metric, SCHEME_COLORS.get(policy, f"C{k + 2}"), label, 0.08 * (k - (len(groups) - 1) / 2))
+            _errorbars(ax, agg, metric, SCHEME_COLORS.get(policy, f"C{k + 2}"), label,
+                       0.08 * (k - (len(groups) - 1) / 2))
         ax.set_xlabel("follower i")
         ax.set_ylabel(LABELS[metric], fontsize=9)
         ax.grid(alpha=0.3)
     n = len(groups[0][2]["metrics"]["spacing_error_std_m"])
     if paper:
         stars = dict(marker="*", ms=11, ls="none", mec="k", mew=0.6)
-        axes[0, 0].plot([1, 2, n], [PAPER_MAX_E[1], PAPER_MAX_E[2], PAPER_MAX_E["last"]], color="k", label="paper (DIFT)", **stars)
+        axes[0, 0].plot([1, 2, n], [PAPER_MAX_E[1], PAPER_MAX_E[2], PAPER_MAX_E["last"]], color="k",
+                        label="paper (DIFT)", **stars)
         for policy, v in PAPER_STD_E_LAST.items():
             axes[0, 1].plot([n], [v], color=SCHEME_COLORS[policy], label=f"paper ({policy.upper()})", **stars)
     leader = groups[0][2]["leader_speed_std_mps"]["mean"]
@@ -229,7 +233,8 @@ def sweep_figure(sweep: dict, out: Path) -> Path:
         axes[1, col].set_xlabel("mean V2V loss rate over all links (measured)")
     handles = [Line2D([], [], color=SCHEME_COLORS[p], label=p.upper()) for p in ("dift", "fift")]
     handles += [Line2D([], [], color="grey", marker=m, ls="none", label={"perfect": "perfect channel",
-                "range": "R = 1000..15 m, I = 1 %", "interference": "I = 0..10 %, R = 40 m"}[f]) for f, m in markers.items()]
+                "range": "R = 1000..15 m, I = 1 %", "interference": "I = 0..10 %, R = 40 m"}[f])
+                for f, m in markers.items()]
     for ax in axes.flat:
         ax.grid(alpha=0.3)
     axes[0, 1].legend(handles=handles, fontsize=7)
@@ -259,7 +264,8 @@ def _save(fig, path: Path) -> Path:
 def _case_line(c: dict) -> list[str]:
     sc = c["scenario"]
     lead = sc["leader"].get("lead_in")
-    leader = "NGSIM I-80" + (f" after a synthetic lead-in from {lead['from_speed']:g} m/s ({lead['duration']:g} s)" if lead else "")
+    leader = "NGSIM I-80" + (f" after a synthetic lead-in from {lead['from_speed']:g} m/s ({lead['duration']:g} s)"
+                             if lead else "")
     loss = ", ".join(f"{k}={v}" for k, v in sc["channel"]["loss"].items())
     return [c["label"], f"`{c['file']}`", sc["controller"]["policy"].upper(), sc["controller"]["discretisation"],
             leader, loss, f"{sc['duration']:g} s" if sc["duration"] else "profile"]
@@ -291,7 +297,8 @@ def section_emulator(res: dict) -> str:
             continue
         rows.append([c["label"], sh["seed"], sh["steps"], f"{sh['wall_s']:.1f}", sh["frames"],
                      f"{sh['load_percent']:.1f} %" if sh.get("load_percent") is not None else "–", sh["hub_dropped"],
-                     _yes(sh["trajectory_identical"]), _yes(sh["delivered_identical"]), _yes(sh["pdr_log_equals_summary"])])
+                     _yes(sh["trajectory_identical"]), _yes(sh["delivered_identical"]),
+                     _yes(sh["pdr_log_equals_summary"])])
     s = "## 2. The emulator: lockstep runs over the bus against the twin\n\n"
     if not rows:
         return s + "No lockstep run (`--engine twin`).\n\n"
@@ -315,7 +322,8 @@ def claims_rows(a: dict, b: dict, d: dict) -> list[list[str]]:
     rows = []
     for i, key in ((1, 1), (2, 2), (n, "last")):
         rows.append([f"max \\|e\\|, follower {i} [m] (Fig. 4a)", f"{PAPER_MAX_E[key]:.2f} (DIFT)",
-                     pm(a["metrics"][mx][i - 1]), pm(b["metrics"][mx][i - 1]), signed(d[mx][i - 1]), verdict(d[mx][i - 1])])
+                     pm(a["metrics"][mx][i - 1]), pm(b["metrics"][mx][i - 1]), signed(d[mx][i - 1]),
+                     verdict(d[mx][i - 1])])
     m = [a["metrics"][mx][i]["mean"] for i in (0, 1, n - 1)]
     rows.append(["DIFT max \\|e\\| falls 1 > 2 > last (Fig. 4a)", "yes", "yes" if m[0] > m[1] > m[2] else
                  f"no ({m[0]:.2f}, {m[1]:.2f}, {m[2]:.2f})", "", "", ""])
@@ -357,7 +365,7 @@ def section_timeseries(res: dict, figs: dict) -> str:
     return s
 
 
-def per_vehicle_rows(agg: dict) -> list[list[str]]:
+def per_vehicle_rows(agg: dict) -> list[list[str | int]]:
     m = agg["metrics"]
     return [[i + 1, pm(m["spacing_error_max_abs_m"][i]), pm(m["spacing_error_std_m"][i]),
              pm(m["speed_error_std_mps"][i]), pm(m["speed_std_mps"][i]), pm(m["min_gap_m"][i], 2),
@@ -400,14 +408,14 @@ def section_topology(res: dict, figs: dict) -> str:
     s += table(["link"] + [c["label"] for c in cases], rows) + "\n"
     s += "Mode occupancy, % of steps (CACC1 / CACC2 / CACC3 / ACC), mean over seeds, whole run:\n\n"
     n = len(cases[0]["windows"]["whole"]["metrics"]["occ_ACC"])
-    rows = []
+    occupancy_rows = []
     for i in range(n):
-        row = [i + 1]
+        row: list[str | int] = [i + 1]
         for c in cases:
             m = c["windows"]["whole"]["metrics"]
             row.append(" / ".join(f"{100 * m[f'occ_{mode.name}'][i]['mean']:.1f}" for mode in Mode))
-        rows.append(row)
-    s += table(["follower"] + [c["label"] for c in cases], rows) + "\n"
+        occupancy_rows.append(row)
+    s += table(["follower"] + [c["label"] for c in cases], occupancy_rows) + "\n"
     for c in cases:
         s += f"![{c['label']}]({figs['topology'][c['label']]})\n\n"
     return s
@@ -431,7 +439,8 @@ def section_safety(res: dict) -> str:
         st = c["windows"]["whole"]["platoon"]
         rows.append([c["label"], f"{st['seeds_with_collision']}/{len(res['seeds'])}", pm(st["min_gap_m"], 2),
                      pm(st["saturation"], 2, 100) + " %", pm(st["spacing_error_max_abs_m"], 2)])
-    return s + table(["scenario", "seeds with a collision", "min gap [m]", "saturated commands", "max \\|e\\| [m]"], rows) + "\n"
+    header = ["scenario", "seeds with a collision", "min gap [m]", "saturated commands", "max \\|e\\| [m]"]
+    return s + table(header, rows) + "\n"
 
 
 def section_sweep(res: dict, figs: dict) -> str:
@@ -485,7 +494,7 @@ def section_string(res: dict) -> str:
 
 
 def write_figures(res: dict, shows: dict, out: Path) -> dict:
-    figs = {"errors": {}, "topology": {}, "std": {}, "sweep": None}
+    figs: dict[str, Any] = {"errors": {}, "topology": {}, "std": {}, "sweep": None}
     for c in res["cases"]:
         r = shows[c["label"]]
         figs["errors"][c["label"]] = errors_figure(r, c, out).name

@@ -32,7 +32,7 @@ class LeaderProfile:
     lead_in_steps: int = 0
 
     @classmethod
-    def load(cls, path: str | Path) -> "LeaderProfile":
+    def load(cls, path: str | Path) -> LeaderProfile:
         path = Path(path)
         try:
             with path.open(newline="") as f:
@@ -65,7 +65,7 @@ class LeaderProfile:
         """u0(k) for k = 0 .. len-2 (see the class docstring)."""
         return np.diff(self.v) / self.dt
 
-    def with_lead_in(self, from_speed: float, duration: float) -> "LeaderProfile":
+    def with_lead_in(self, from_speed: float, duration: float) -> LeaderProfile:
         """This profile behind a synthetic lead-in of ``duration`` s (a whole number of steps).
 
         The lead-in speed is a raised-cosine blend v(t) = v_r + (from_speed - v_r)(1 + cos(pi t/D))/2,
