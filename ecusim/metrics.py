@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -20,7 +21,7 @@ def summary(r: RunResult) -> dict:
     """summary.json: per-vehicle errors, speed std, min gap, collisions, mode occupancy; per-link PDR."""
     e, dv, gap = r.spacing_error(), r.speed_error(), r.gap()
     T = r.scenario.dt
-    vehicles = []
+    vehicles: list[dict[str, Any]] = []
     for i in range(1, r.followers + 1):
         modes = r.mode[:, i]
         occupancy = {m.name: float(np.mean(modes == m)) for m in Mode}
@@ -64,7 +65,6 @@ def summary(r: RunResult) -> dict:
     if r.scenario.faults or any(e["event"].startswith(("fault_", "command_", "fallback_")) for e in r.events):
         out["failsafe"] = failsafe_summary(r)
     if r.scenario.faults:
-
         out["faults"] = describe(FaultPlan(r.scenario))
     return out
 
@@ -72,7 +72,6 @@ def summary(r: RunResult) -> dict:
 def failsafe_summary(r: RunResult) -> dict:
     """Per follower: steps on the plant's command fallback and in the ECU's FAULT state, and the
     largest change of applied acceleration between steps (the jump a restart must not make)."""
-
     count = Counter((e["event"], e.get("vehicle")) for e in r.events)
     jerk = np.abs(np.diff(r.a[:, 1:], axis=0)) / r.scenario.dt if len(r.t) > 1 else np.zeros((0, r.followers))
     return {
@@ -103,9 +102,11 @@ def trajectory_csv(r: RunResult) -> str:
     t = np.repeat([repr(round(t, 6)) for t in r.t.tolist()], n1).tolist()
     vehicle = [str(i) for i in range(n1)] * len(r.t)
     a = col(r.a)
+    # u: the command received and applied; empty where there was none (the fallback's a applied)
+    u = a if np.array_equal(r.u, r.a) else ["" if x != x else repr(x) for x in r.u.ravel().tolist()]
     mode = [names[m] for m in r.mode.ravel().tolist()]
-    rows = zip(t, vehicle, col(r.x), col(r.v), a, a, mode, map(str, r.alpha.ravel().tolist()),
-               map(str, r.beta.ravel().tolist()), col(e), col(dv))
+    rows = zip(t, vehicle, col(r.x), col(r.v), a, u, mode, map(str, r.alpha.ravel().tolist()),
+               map(str, r.beta.ravel().tolist()), col(e), col(dv), strict=True)  # all (K, N+1) flattened
     return ",".join(TRAJECTORY_COLUMNS) + "\n" + "".join(",".join(row) + "\n" for row in rows)
 
 
