@@ -174,3 +174,18 @@ def test_cli_twin_writes_run_folder(tmp_path):
         assert mode[(ev["step"], ev["vehicle"])] == ev["to"]
     assert all(mode[(k, 0)] == "LEADER" for k in range(2400))
     assert LEADER_MODE == -1
+
+
+def test_u_column_is_the_received_command_and_empty_under_the_fallback():
+    from ecusim import testing
+    from ecusim.metrics import trajectory_csv
+
+    sc = testing.scenario(ROOT / "scenarios" / "ngsim.yaml", duration=12.0, platoon={"followers": 4},
+                          controller={"L": 7.0}, faults=[{"kind": "ecu_crash", "vehicle": 3, "at_step": 60}])
+    r = run_twin(sc)
+    assert np.array_equal(r.u[:60], r.a[:60])  # every command received and applied before the crash
+    assert np.isnan(r.u[60:, 3]).all() and not np.isnan(r.a[60:, 3]).any()  # then the fallback's a
+    assert np.array_equal(r.u[:, [0, 1, 2, 4]], r.a[:, [0, 1, 2, 4]])
+    rows = [line.split(",") for line in trajectory_csv(r).splitlines()[1:]]
+    u3 = [row[5] for row in rows if row[1] == "3"]
+    assert u3[59] != "" and all(x == "" for x in u3[60:])
