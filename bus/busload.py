@@ -30,6 +30,7 @@ from bus.cli_common import (
     report_error,
     run_on_bus,
 )
+from bus.sniffer import load_codec
 from bus.stats import (
     DEFAULT_BITRATE,
     DEFAULT_THRESHOLD,
@@ -161,8 +162,6 @@ def run(args: argparse.Namespace) -> int:
         cfg, scenario = bus_config(args)
         codec = None
         if not args.no_dbc:
-            from bus.sniffer import load_codec
-
             codec = load_codec(args.dbc or (scenario.dbc if scenario is not None else DEFAULT_DBC))
         bitrate = args.bitrate or (dbc_bitrate(codec) if codec is not None else None) or DEFAULT_BITRATE
         def start(bus):

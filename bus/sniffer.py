@@ -47,7 +47,7 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
+from typing import TextIO
 
 import can
 
@@ -62,9 +62,8 @@ from bus.cli_common import (
     report_error,
     run_on_bus,
 )
-
-if TYPE_CHECKING:  # bus.codec (cantools) is imported only when a DBC is needed
-    from bus.codec import Codec
+from bus.codec import Codec
+from bus.errors import CodecError, UnknownMessage
 
 TOOL = "dump"
 
@@ -263,8 +262,6 @@ class Decoder:
             self._layout[m.name] = fields
 
     def describe(self, msg: can.Message) -> str:
-        from bus.codec import CodecError, UnknownMessage
-
         try:
             decoded = self.codec.decode(msg, decode_choices=True)
         except UnknownMessage:
@@ -372,8 +369,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load_codec(path: str | Path) -> Codec:
-    from bus.codec import Codec, CodecError
-
     try:
         return Codec.load(path)
     except CodecError as exc:

@@ -51,6 +51,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import can
+import cantools
 
 log = logging.getLogger(__name__)
 
@@ -173,8 +174,6 @@ def message_names(db) -> dict[tuple[int, bool], str]:
     if db is None:
         return {}
     if isinstance(db, (str, Path)):
-        import cantools
-
         db = cantools.database.load_file(str(db), database_format="dbc")
     if hasattr(db, "db") and hasattr(db, "decode"):  # bus.codec.Codec
         db = db.db

@@ -16,6 +16,7 @@ difference is taken per seed (paired) and is called significant when its interva
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import functools
 import json
@@ -30,9 +31,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
+import yaml
 
+from bus import loss as bus_loss
+from bus.errors import ConfigError as CliError
+from bus.protocol import MODE_NAMES, Mode
+from ecusim import analysis
+from ecusim.metrics import summary, trajectory_csv
+from ecusim.params import load_codec
+from ecusim.result import RunResult
 from ecusim.scenario import Scenario, load_scenario, parse_scenario
+from ecusim.supervisor import Supervisor
+from ecusim.twin import run_twin
+from plant.record import mode_switch_events
 
 log = logging.getLogger(__name__)
 
@@ -166,8 +179,6 @@ def window(r, k0: int):
 
 def unstable_band(sc: Scenario) -> tuple[float, float] | None:
     """The band of omega (rad/s) where |SS_CACC1(j omega)| > 1 (eqs. 29-30, `ecu-sim analyze`)."""
-    from ecu.controller import Mode
-    from ecusim import analysis
 
     omega = np.geomspace(1e-3, 50.0, 20001)
     above = omega[analysis.ss_magnitude(Mode.CACC1, sc.controller.w.CACC1, sc.controller.h_d, omega) > 1.0]
@@ -192,7 +203,6 @@ def band_gain(r, band: tuple[float, float] | None) -> list[float | None]:
 
 def run_metrics(r, limit: float, band: tuple[float, float] | None) -> dict:
     """Per-vehicle METRICS, per-link PDR and the leader's speed std of one run (or window)."""
-    from ecusim.metrics import summary
 
     s = summary(r)
     out: dict = {m: [] for m in METRICS}
@@ -230,7 +240,6 @@ def accel_limit(codec) -> float:
 
 def twin_task(codec, task: tuple) -> dict:
     """Pool worker: (key, seed, scenario) -> {"key", "seed", "windows"} from one twin run."""
-    from ecusim.twin import run_twin
 
     key, seed, sc = task
     r = run_twin(with_seed(sc, seed), codec)
@@ -263,7 +272,6 @@ class LockstepFailed(RuntimeError):
 
 def run_lockstep(sc: Scenario, codec, folder: Path, timeout_s: float = 600.0):
     """One ``ecu-sim up`` run (real processes, the hub on a free port); returns it read back."""
-    from ecusim.supervisor import Supervisor
 
     status, reason = Supervisor(with_free_port(sc), codec, folder, figures=False, timeout_s=timeout_s).run()
     if status != 0:
@@ -277,14 +285,8 @@ def load_run(folder: Path, codec):
     The V2V deliveries are read from bus.log: a ``V2V_Rx_src_dst`` frame between ``SIM_Sync(k)``
     and ``SIM_Sync(k+1)`` is link src->dst delivered at step k.
     """
-    import csv
 
-    import yaml
 
-    from bus import loss
-    from bus.protocol import MODE_NAMES
-    from ecusim.result import RunResult
-    from plant.record import mode_switch_events
 
     folder = Path(folder)
     sc = parse_scenario(yaml.safe_load((folder / "scenario.yaml").read_text()), folder, str(folder / "scenario.yaml"))
@@ -298,7 +300,7 @@ def load_run(folder: Path, codec):
 
     names = {name: value for value, name in MODE_NAMES.items()}
     mode = col("mode", names.__getitem__, np.int8)
-    links = loss.platoon_links(sc.platoon.followers)
+    links = bus_loss.platoon_links(sc.platoon.followers)
     summary = json.loads((folder / "summary.json").read_text())
     return RunResult(scenario=sc, t=col("t")[:, 0], x=col("x"), v=col("v"), a=col("a"),
                      u=col("u", lambda text: float(text) if text else math.nan), mode=mode,
@@ -309,7 +311,6 @@ def load_run(folder: Path, codec):
 
 def delivered_from_log(path: Path, codec, links: Sequence[tuple[int, int]], steps: int) -> np.ndarray:
     """(steps, links) bool: which BSMs the channel emulator forwarded, from a candump -L bus.log."""
-    import can
 
     rx = {codec.message(f"V2V_Rx_{s}_{d}").frame_id: j for j, (s, d) in enumerate(links)}
     sync = codec.message("SIM_Sync").frame_id
@@ -328,7 +329,6 @@ def delivered_from_log(path: Path, codec, links: Sequence[tuple[int, int]], step
 
 def lockstep_check(lock, twin, folder: Path) -> dict:
     """Does the lockstep run equal the twin? trajectory.csv bytes, deliveries from bus.log, PDR."""
-    from ecusim.metrics import trajectory_csv
 
     summary = json.loads((folder / "summary.json").read_text())
     pdr_log = np.mean(lock.delivered, axis=0) if len(lock.t) else np.zeros(len(lock.links))
@@ -434,7 +434,6 @@ def sweep_summary(label: str, family: str, loss: dict, links, dift: list[dict], 
 
 def run_sweep(base: Scenario, seeds: Sequence[int], runner: Callable[[list[tuple]], list[dict]]) -> dict:
     """The loss sweep on ``base`` with policy dift and fift at every level (same seeds)."""
-    from bus import loss as bus_loss
 
     levels = sweep_levels()
     tasks = []
@@ -490,7 +489,6 @@ def _say(args: argparse.Namespace, text: str) -> None:
 def showcase(case: Case, codec, args: argparse.Namespace, runs_dir: Path) -> tuple[object, dict]:
     """The run at the file's seed for the time-series figures: lockstep (checked against the
     twin, bit for bit) or twin."""
-    from ecusim.twin import run_twin
 
     twin = run_twin(case.scenario, codec)
     info = {"seed": case.scenario.seed, "engine": args.engine}
@@ -594,9 +592,7 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bus.errors import ConfigError as CliError
-    from ecusim import report
-    from ecusim.params import load_codec
+    from ecusim import report  # noqa: PLC0415 - matplotlib, an optional heavy import
 
     seeds = _seeds(args)
     if not seeds or args.seeds < 1:

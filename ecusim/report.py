@@ -19,8 +19,12 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.colors import to_rgb  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 
-from ecu.controller import Mode  # noqa: E402
+from bus.loss import platoon_links  # noqa: E402
+from bus.protocol import Mode  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -127,7 +131,6 @@ def _lost_share(delivered: np.ndarray, per: int) -> np.ndarray:
 def _mode_rgb(mode: np.ndarray, per: int) -> np.ndarray:
     """(followers, bins, 3) image: each follower's mode colour averaged over bins of ``per`` steps,
     so a short ACC spell tints its second instead of vanishing or being aliased."""
-    from matplotlib.colors import to_rgb
 
     rgb = np.array([to_rgb(c) for c in MODE_COLORS])[mode[:, 1:]]  # (K, n, 3)
     k = rgb.shape[0] // per * per
@@ -137,7 +140,6 @@ def _mode_rgb(mode: np.ndarray, per: int) -> np.ndarray:
 def topology_figure(r, case: dict, out: Path) -> Path:
     """Which V2V links delivered and which mode each follower was in: the whole run per second
     (share lost; mode colours mixed by time share) and 20 s step by step."""
-    from matplotlib.patches import Patch
 
     n, dt, nl = r.followers, r.scenario.dt, len(r.links)
     zoom = _zoom(r, case["lead_in_steps"])
@@ -212,7 +214,6 @@ def std_figure(groups: list[tuple[str, str, dict]], title: str, out: Path, name:
 def sweep_figure(sweep: dict, out: Path) -> Path:
     """Last follower's spacing-error and speed-error std, DIFT vs FIFT, against the measured mean
     link loss, and the paired difference FIFT - DIFT (95 % intervals)."""
-    from matplotlib.lines import Line2D
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.6), sharex=True)
     markers = {"perfect": "s", "range": "o", "interference": "^"}
@@ -422,7 +423,6 @@ def section_topology(res: dict, figs: dict) -> str:
 
 
 def _link_names(n_links: int) -> list[str]:
-    from bus.loss import platoon_links
 
     n = 1
     while len(platoon_links(n)) < n_links:
