@@ -37,8 +37,20 @@ from bus.protocol import (
     TARGET_ALL,
     TARGET_MESSAGE_FLAG,
 )
-from ecusim.scenario import FaultConfig, Scenario, ScenarioError, check_fault, check_overlaps, parse_fault
-
+from ecusim.scenario import (
+    BabblingNode,
+    EcuRestart,
+    FaultConfig,
+    FrameCorrupt,
+    FrameDrop,
+    NodeBusOff,
+    Scenario,
+    ScenarioError,
+    V2VDelay,
+    check_fault,
+    check_overlaps,
+    parse_fault,
+)
 
 
 @dataclass(frozen=True)
@@ -60,16 +72,20 @@ class Active:
     def target(self) -> str:
         """What it acts on, for events: 'ecu4', '2->3', 'ECU_AccelCmd_3', 'all links'."""
         f = self.fault
-        if getattr(f, "vehicle", None) is not None:
-            return f"ecu{f.vehicle}" if f.kind.startswith("ecu") else f"vehicle {f.vehicle}"
-        if getattr(f, "message", None):
-            return f.message
-        if getattr(f, "node", None):
-            return f.node
-        src, dst = getattr(f, "src", None), getattr(f, "dst", None)
+        vehicle: int | None = getattr(f, "vehicle", None)
+        if vehicle is not None:
+            return f"ecu{vehicle}" if f.kind.startswith("ecu") else f"vehicle {vehicle}"
+        message: str | None = getattr(f, "message", None)
+        if message:
+            return message
+        node: str | None = getattr(f, "node", None)
+        if node:
+            return node
+        src: int | None = getattr(f, "src", None)
+        dst: int | None = getattr(f, "dst", None)
         if src is not None or dst is not None:
             return f"{'*' if src is None else src}->{'*' if dst is None else dst}"
-        if f.kind == "babbling_node":
+        if isinstance(f, BabblingNode):
             return f"id 0x{f.frame_id:03X}"
         return "all links"
 
@@ -181,33 +197,37 @@ class FaultPlan:
 
     def ecu_restarts(self, i: int, k: int) -> bool:
         """A new ECU process for follower i starts with step k."""
-        return any(a.kind == "ecu_restart" and a.fault.vehicle == i and a.k1 == k for a in self.faults)
+        return any(isinstance(a.fault, EcuRestart) and a.fault.vehicle == i and a.k1 == k for a in self.faults)
 
     def channel_off(self, k: int) -> bool:
-        return any(a.kind == "node_bus_off" and a.fault.node == "channel" for a in self.on(k))
+        return any(isinstance(a.fault, NodeBusOff) and a.fault.node == "channel" for a in self.on(k))
 
     # ---- frames --------------------------------------------------------------------------
 
     def dropped(self, message: str, k: int) -> bool:
-        return any(a.kind == "frame_drop" and a.fault.message == message for a in self.on(k))
+        return any(isinstance(a.fault, FrameDrop) and a.fault.message == message for a in self.on(k))
 
     def corruption(self, message: str, k: int) -> Active | None:
         for a in self.on(k):
-            if a.kind == "frame_corrupt" and a.fault.message == message:
+            if isinstance(a.fault, FrameCorrupt) and a.fault.message == message:
                 return a
         return None
 
     def corrupt(self, a: Active, k: int, data: bytes) -> bytes:
-        """``data`` with ``bits`` distinct bits flipped (positions seeded by fault and step)."""
+        """``data`` with ``bits`` distinct bits flipped (positions seeded by fault and step);
+        ``a`` is a frame_corrupt fault (:meth:`corruption`)."""
+        f = a.fault
+        if not isinstance(f, FrameCorrupt):
+            raise TypeError(f"corrupt: fault {a.index} is {f.kind}, not frame_corrupt")
         rng = np.random.default_rng([self.sc.seed, a.index, k, 0xC0])
         nbits = len(data) * 8
-        flip = rng.choice(nbits, size=min(a.fault.bits, nbits), replace=False)
+        flip = rng.choice(nbits, size=min(f.bits, nbits), replace=False)
         b = bytearray(data)
         for pos in flip.tolist():
             b[pos // 8] ^= 1 << (pos % 8)
         return bytes(b)
 
-    def tx(self, message: str, k: int, frame):
+    def tx(self, message: str, k: int, frame: can.Message) -> can.Message | None:
         """The frame as the sender puts it on the bus at step k: None (dropped), corrupted or unchanged."""
         if not self.faults:
             return frame
@@ -246,7 +266,7 @@ class FaultPlan:
         return mask
 
     def v2v_delay(self, k: int) -> float:
-        return max((a.fault.delay for a in self.on(k) if a.kind == "v2v_delay"), default=0.0)
+        return max((a.fault.delay for a in self.on(k) if isinstance(a.fault, V2VDelay)), default=0.0)
 
     # ---- plant sensors -------------------------------------------------------------------
 
@@ -279,16 +299,26 @@ def fault_events(plan: FaultPlan, k: int) -> list[dict]:
 def sim_fault_values(a: Active, phase: str, k: int) -> dict:
     """Signal values of the SIM_Fault frame that announces an edge of fault ``a``."""
     f = a.fault
-    target = getattr(f, "vehicle", None)
-    if target is None and getattr(f, "message", None):
-        target = TARGET_MESSAGE_FLAG | int(re.search(r"\d+$", f.message).group())  # message's vehicle, flagged
-    if target is None and getattr(f, "node", None):
-        target = 0 if f.node == "channel" else int(f.node[3:])
+    target: int | None = getattr(f, "vehicle", None)
+    message: str | None = getattr(f, "message", None)
+    if target is None and message:
+        target = TARGET_MESSAGE_FLAG | _message_vehicle(message)  # message's vehicle, flagged
+    node: str | None = getattr(f, "node", None)
+    if target is None and node:
+        target = 0 if node == "channel" else int(node[3:])
     if target is None:
         target = getattr(f, "dst", None)
     return {"Index": a.index & 0xFF, "Kind": FAULT_KIND_CODES[f.kind],
             "Phase": PHASE_START if phase == "start" else PHASE_END,
             "Target": TARGET_ALL if target is None else target, "Step": k & STEP_LOW_MASK}
+
+
+def _message_vehicle(message: str) -> int:
+    """The vehicle a frame fault's message names: its number suffix (ECU_AccelCmd_3 -> 3)."""
+    m = re.search(r"\d+$", message)
+    if m is None:  # check_fault admits only messages that end in their vehicle
+        raise ValueError(f"message {message!r} names no vehicle")
+    return int(m.group())
 
 
 __all__ = ["FaultPlan", "Active", "describe", "fault_events", "sim_fault_values"]

@@ -9,8 +9,10 @@ line that names the file and the offending key.  Relative paths in a scenario
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
+from itertools import pairwise
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Self
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
@@ -110,7 +112,7 @@ class TraceLoss(_Strict):
 
 
 LossConfig = Annotated[
-    Union[PerfectLoss, BernoulliLoss, DistanceLoss, GilbertElliottLoss, TraceLoss],
+    PerfectLoss | BernoulliLoss | DistanceLoss | GilbertElliottLoss | TraceLoss,
     Field(discriminator="model"),
 ]
 
@@ -152,8 +154,13 @@ class _Fault(_Strict):
     #: kinds whose duration is required (a window) or forbidden (permanent)
     _needs_duration: ClassVar[bool | None] = None
 
+    if TYPE_CHECKING:
+        # every concrete fault declares its own Literal ``kind``; not a field here, which would
+        # move ``kind`` first in every fault's fields (and so in the dumped scenario)
+        kind: str
+
     @model_validator(mode="after")
-    def _when(self):
+    def _when(self) -> Self:
         if (self.start is None) == (self.at_step is None):
             raise ValueError("give exactly one of start (s) and at_step")
         if self.duration is not None and self.steps is not None:
@@ -167,7 +174,12 @@ class _Fault(_Strict):
 
     def window(self, dt: float) -> tuple[int, int | None]:
         """[first step, end step) of the fault; end None = to the end of the run."""
-        k0 = self.at_step if self.at_step is not None else int(round(self.start / dt))
+        if self.at_step is not None:
+            k0 = self.at_step
+        elif self.start is not None:
+            k0 = int(round(self.start / dt))
+        else:  # unreachable once validated (_when)
+            raise ValueError("give exactly one of start (s) and at_step")
         if self.steps is not None:
             return k0, k0 + self.steps
         if self.duration is not None:
@@ -288,13 +300,13 @@ class RadarNoise(_Fault):
 
 
 FaultConfig = Annotated[
-    Union[LinkDown, V2VBlackout, BurstLoss, V2VDelay, EcuCrash, EcuHang, EcuRestart, FrameCorrupt, FrameDrop,
-          BabblingNode, NodeBusOff, RadarDropout, RadarNoise],
+    LinkDown | V2VBlackout | BurstLoss | V2VDelay | EcuCrash | EcuHang | EcuRestart | FrameCorrupt | FrameDrop
+    | BabblingNode | NodeBusOff | RadarDropout | RadarNoise,
     Field(discriminator="kind"),
 ]
 
 
-def parse_fault(data: Any) -> "FaultConfig":
+def parse_fault(data: Any) -> FaultConfig:
     """One fault from a mapping (the pytest API's faults in code); ScenarioError on bad input."""
     try:
         return TypeAdapter(FaultConfig).validate_python(data)
@@ -349,7 +361,7 @@ class Scenario(_Strict):
     output_dir: Path = Path("runs")
 
     @model_validator(mode="after")
-    def _links_exist(self) -> "Scenario":
+    def _links_exist(self) -> Scenario:
         n = self.platoon.followers
         for i, o in enumerate(self.channel.outages):
             where = f"channel.outages.{i}"
@@ -378,12 +390,14 @@ class Scenario(_Strict):
         return int(round(duration / self.dt))
 
 
-def check_fault(f, followers: int, timing: str, where: str = "fault") -> None:
+def check_fault(f: FaultConfig, followers: int, timing: str, where: str = "fault") -> None:
     """The checks of a fault that need the platoon: vehicles, links, messages, nodes exist."""
     n = followers
-    if getattr(f, "vehicle", None) is not None and f.vehicle > n:
-        raise ValueError(f"{where}.vehicle: vehicle {f.vehicle} does not exist (followers: {n})")
-    src, dst = getattr(f, "src", None), getattr(f, "dst", None)
+    vehicle: int | None = getattr(f, "vehicle", None)
+    if vehicle is not None and vehicle > n:
+        raise ValueError(f"{where}.vehicle: vehicle {vehicle} does not exist (followers: {n})")
+    src: int | None = getattr(f, "src", None)
+    dst: int | None = getattr(f, "dst", None)
     if src is not None and src > n:
         raise ValueError(f"{where}.src: vehicle {src} does not exist (followers: {n})")
     if dst is not None and dst > n:
@@ -410,7 +424,7 @@ def check_fault(f, followers: int, timing: str, where: str = "fault") -> None:
             raise ValueError(f"{where}.node: {f.node!r} is not channel or ecu1..ecu{n}")
 
 
-def _process_target(f) -> str | None:
+def _process_target(f: FaultConfig) -> str | None:
     """The process a process fault acts on ('ecu3', 'channel', 'babbler'), else None."""
     if f.kind in ("ecu_crash", "ecu_hang", "ecu_restart"):
         return f"ecu{f.vehicle}"
@@ -421,7 +435,7 @@ def _process_target(f) -> str | None:
     return None
 
 
-def check_overlaps(faults, dt: float, first_new: int | None = None) -> None:
+def check_overlaps(faults: Iterable[FaultConfig], dt: float, first_new: int | None = None) -> None:
     """Process faults on one process must not overlap (and nothing follows a crash): the
     supervisor acts on each edge, so two at once would leave the process in neither state.
     ``first_new``: only the faults from that index on are new (injected ones)."""
@@ -434,7 +448,7 @@ def check_overlaps(faults, dt: float, first_new: int | None = None) -> None:
         spans.setdefault(target, []).append((k0, float("inf") if k1 is None else k1, i))
     for target, ws in spans.items():
         ws.sort()
-        for (a0, a1, i), (b0, b1, j) in zip(ws, ws[1:]):
+        for (a0, a1, i), (b0, _b1, j) in pairwise(ws):
             if b0 < a1 and (first_new is None or max(i, j) >= first_new):
                 later = max(i, j)
                 raise ValueError(f"faults.{later}: overlaps faults.{min(i, j)} on {target} (steps {a0}.."

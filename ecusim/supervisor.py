@@ -26,9 +26,13 @@ import multiprocessing as mp
 import os
 import signal
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
 from pathlib import Path
+from typing import Any
 
 from bus.codec import Codec
 from bus.errors import BusError, RunError
@@ -39,7 +43,7 @@ from bus.stats import frame_bits
 from ecusim import params, roles
 from ecusim.faults import FaultPlan, describe
 from ecusim.proc import Stop, die_with_parent, set_process_name, stop_on_signals
-from ecusim.scenario import Scenario
+from ecusim.scenario import BabblingNode, EcuCrash, EcuHang, EcuRestart, FaultConfig, NodeBusOff, Scenario
 from ecusim.shell import EXIT_ERROR, Control
 
 log = logging.getLogger(__name__)
@@ -47,14 +51,14 @@ log = logging.getLogger(__name__)
 _CTX = mp.get_context("fork")
 
 
-def _child(name: str, target, conn: Connection) -> None:
+def _child(name: str, target: Callable[..., int], conn: Connection) -> None:
     """Entry point of a forked node: die with the supervisor, end on SIGTERM, report through conn
     (and take control messages from it: :class:`ecusim.shell.Control`)."""
     die_with_parent()
     set_process_name(f"ecu-sim-{name}")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
 
-    def report(event: str, **fields) -> None:
+    def report(event: str, **fields: Any) -> None:
         try:
             conn.send({"event": event, **fields})
         except (BrokenPipeError, OSError):
@@ -79,14 +83,14 @@ def _child(name: str, target, conn: Connection) -> None:
     os._exit(status)
 
 
-def _takes_control(target) -> bool:
+def _takes_control(target: Callable[..., int]) -> bool:
     return "control" in inspect.signature(target).parameters
 
 
 @dataclass
 class Node:
     name: str
-    proc: mp.Process
+    proc: BaseProcess
     conn: Connection
     ready: bool = False
     exitcode: int | None = None
@@ -127,7 +131,7 @@ class Supervisor:
 
     # ---- processes -----------------------------------------------------------------------
 
-    def _spawn(self, name: str, target, *args, **kwargs) -> Node:
+    def _spawn(self, name: str, target: Callable[..., int], *args: Any, **kwargs: Any) -> Node:
         recv_end, send_end = _CTX.Pipe(duplex=True)
         proc = _CTX.Process(target=_child, args=(name, functools.partial(target, *args, **kwargs), send_end),
                             name=f"ecu-sim {name}")
@@ -149,7 +153,7 @@ class Supervisor:
         waitables = {n.conn: n for n in live if not n.conn.closed}
         sentinels = {n.proc.sentinel: n for n in live}
         for obj in wait([*waitables, *sentinels], timeout):
-            if obj in waitables:
+            if isinstance(obj, Connection):
                 node = waitables[obj]
                 try:
                     msg = node.conn.recv()
@@ -157,7 +161,7 @@ class Supervisor:
                     node.conn.close()
                     continue
                 self._on_report(node, msg)
-            else:
+            elif isinstance(obj, int):  # a process sentinel: the process ended
                 node = sentinels[obj]
                 node.proc.join()
                 # drain what it said before exiting
@@ -250,7 +254,8 @@ class Supervisor:
 
     def _exit_text(self, node: Node) -> str:
         code = node.exitcode
-        how = f"was killed by {signal.Signals(-code).name}" if code is not None and code < 0 else f"exited with status {code}"
+        how = (f"was killed by {signal.Signals(-code).name}" if code is not None and code < 0
+               else f"exited with status {code}")
         why = node.last.get("error") or node.last.get("reason")
         return f"{node.name} (pid {node.proc.pid}) {how}" + (f": {why}" if why else "")
 
@@ -268,10 +273,11 @@ class Supervisor:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.display = None
         if live:
-            from ecusim.display import Display  # rich: an optional heavy import, only for the live view
+            # rich: an optional heavy import, only for the live view (lazy: runs without it never load it)
+            from ecusim.display import Display  # noqa: PLC0415
 
             self.display = Display(sc, roles.bitrate(self.codec))
-        self._stop_signals = stop_on_signals(signal.SIGTERM)
+        self._stop_signals: AbstractContextManager[None] | None = stop_on_signals(signal.SIGTERM)
         self._stop_signals.__enter__()
         try:
             self._start_bus()
@@ -362,7 +368,7 @@ class Supervisor:
             self.stop_at = None
             self.advance()
 
-    def inject(self, fault) -> dict:
+    def inject(self, fault: FaultConfig | dict) -> dict:
         """At a pause (lockstep): add a fault starting with the paused step unless it says when;
         every node gets it before the step runs, a process fault acts now."""
         k = self.paused_at
@@ -401,6 +407,8 @@ class Supervisor:
 
     def _realtime_faults(self) -> None:
         """Real time: act on each process-fault edge half a period before its step goes out."""
+        if self.clock is None:  # the plant has not reported its clock yet
+            return
         t0, period = self.clock
         now = time.monotonic()
         for k in sorted(self.plan.process_edges()):
@@ -408,28 +416,27 @@ class Supervisor:
                 self._process_faults(k)
 
     def _process_faults(self, k: int) -> None:
-
         for a, phase in self.plan.edges(k):
             if a.kind not in PROCESS_KINDS or (a.index, phase) in self.done_edges:
                 continue
             self.done_edges.add((a.index, phase))
             f = a.fault
             ev = {"t_wall": self._wall(), "step": k, "t": round(k * self.sc.dt, 6), "fault": a.index, "kind": a.kind}
-            if a.kind in ("ecu_crash", "ecu_restart") and phase == "start":
+            if isinstance(f, (EcuCrash, EcuRestart)) and phase == "start":
                 node = self.nodes[f"ecu{f.vehicle}"]
                 node.expected_exit = True
                 self._signal(node, signal.SIGKILL)
                 node.proc.join(5.0)
                 self._pump(0.0)
                 self.events.append({**ev, "event": "process_kill", "node": node.name, "pid": node.proc.pid})
-            elif a.kind == "ecu_restart":  # end of the downtime: a new process
+            elif isinstance(f, EcuRestart):  # end of the downtime: a new process
                 name = f"ecu{f.vehicle}"
                 sc = self.sc
                 node = self._spawn(name, roles.run_ecu, sc, f.vehicle, self.bus_cfg, self.codec,
                                    injected=list(self.injected))
                 self._wait_ready([name])
                 self.events.append({**ev, "event": "process_restart", "node": name, "pid": node.proc.pid})
-            elif a.kind == "ecu_hang":
+            elif isinstance(f, EcuHang):
                 node = self.nodes[f"ecu{f.vehicle}"]
                 if phase == "end":
                     node.tell({"op": "resume", "step": k})  # read first thing after SIGCONT
@@ -437,17 +444,17 @@ class Supervisor:
                 self._signal(node, signal.SIGSTOP if phase == "start" else signal.SIGCONT)
                 self.events.append({**ev, "event": "process_stop" if phase == "start" else "process_continue",
                                     "node": node.name, "pid": node.proc.pid})
-            elif a.kind == "node_bus_off":
+            elif isinstance(f, NodeBusOff):
                 node = self.nodes[f.node]
                 if phase == "start":
                     node.tell({"op": "bus_off"})
-                    self._wait(lambda: node.bus_off, node, "bus off")
+                    self._wait(lambda n: n.bus_off, node, "bus off")
                 else:
                     node.ready = False
                     node.tell({"op": "bus_on"})
                     self._wait_ready([node.name])
                 self.events.append({**ev, "event": f"bus_{'off' if phase == 'start' else 'on'}", "node": node.name})
-            elif a.kind == "babbling_node":
+            elif isinstance(f, BabblingNode):
                 if phase == "start":
                     rate = f.rate_hz or self._bus_capacity()
                     node = self._spawn("babbler", roles.run_babbler, self.bus_cfg, f.frame_id, rate)
@@ -458,24 +465,27 @@ class Supervisor:
                     node = self.nodes["babbler"]
                     node.expected_exit = True
                     node.proc.terminate()
-                    self._wait(lambda: node.exitcode is not None, node, "babbler stop")
+                    self._wait(lambda n: n.exitcode is not None, node, "babbler stop")
                     self.events.append({**ev, "event": "babbler_stop", "node": "babbler",
                                         "frames": node.last.get("frames")})
 
     def _bus_capacity(self) -> float:
         """8-byte standard frames per second the DBC's bitrate carries (worst-case stuffing)."""
-
         return roles.bitrate(self.codec) / frame_bits(8, False)
 
     def _signal(self, node: Node, sig: int) -> None:
+        pid = node.proc.pid
+        if pid is None:  # never started
+            return
         try:
-            os.kill(node.proc.pid, sig)
+            os.kill(pid, sig)
         except ProcessLookupError:
             pass
 
-    def _wait(self, cond, node: Node, what: str, timeout: float = 10.0) -> None:
+    def _wait(self, cond: Callable[[Node], bool], node: Node, what: str, timeout: float = 10.0) -> None:
+        """Pump until ``cond(node)`` holds; RunFailed if the node dies unexpectedly or the time runs out."""
         deadline = time.monotonic() + timeout
-        while not cond():
+        while not cond(node):
             if node.exitcode is not None and not node.expected_exit:
                 raise RunFailed(f"during {what}, " + self._exit_text(node))
             if time.monotonic() > deadline:
@@ -489,7 +499,8 @@ class Supervisor:
             for ev in self.events:
                 f.write(json.dumps(ev) + "\n")
         path = self.folder / "summary.json"
-        summary = json.loads(path.read_text()) if path.is_file() else {"scenario": self.sc.name, "complete": False}
+        summary: dict[str, Any] = (json.loads(path.read_text()) if path.is_file()
+                                   else {"scenario": self.sc.name, "complete": False})
         summary["run"] = {"status": status, "reason": reason, "wall_s": self._wall(),
                           "processes": {n.name: {"pid": n.proc.pid, "exitcode": n.exitcode, "cpu_s": n.cpu_s}
                                         for n in self.nodes.values()}}
@@ -497,7 +508,6 @@ class Supervisor:
             summary["run"]["replaced_processes"] = [{"node": n.name, "pid": n.proc.pid, "exitcode": n.exitcode}
                                                     for n in self.retired]
         if self.plan:
-
             summary["faults"] = describe(self.plan)
         hub = self.nodes.get("hub")
         if hub is not None and "stats" in hub.last:

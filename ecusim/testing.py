@@ -23,15 +23,14 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 import yaml
-
-import can
 
 from bus.codec import Codec
 from bus.errors import CodecError
@@ -40,14 +39,17 @@ from ecusim import params
 from ecusim.faults import describe
 from ecusim.metrics import summary, write_run
 from ecusim.result import RunResult
-from ecusim.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
+from ecusim.scenario import FaultConfig, Scenario, ScenarioError, load_scenario, parse_scenario
 from ecusim.supervisor import Supervisor
 from ecusim.twin import Twin
 
 _CODES = {name: code for code, name in MODE_NAMES.items()}
 
 
-def scenario(source: str | Path | Scenario | dict, base_dir: str | Path = ".", **overrides) -> Scenario:
+ScenarioSource = str | Path | Scenario | dict  # a scenario file, a mapping or a Scenario
+
+
+def scenario(source: ScenarioSource, base_dir: str | Path = ".", **overrides: Any) -> Scenario:
     """A scenario from a file, a mapping or a Scenario, with top-level keys replaced
     (``duration=30``, ``platoon={"followers": 5}``: nested mappings are merged)."""
     if isinstance(source, Scenario):
@@ -66,7 +68,7 @@ def scenario(source: str | Path | Scenario | dict, base_dir: str | Path = ".", *
     return parse_scenario(data, base, str(source) if not isinstance(source, dict) else "<scenario>")
 
 
-def fault(kind: str | dict, **fields) -> dict:
+def fault(kind: str | dict, **fields: Any) -> dict:
     """A fault as a mapping: ``fault("ecu_crash", vehicle=4)``, ``fault("link_down", src=2, dst=3, duration=1)``."""
     if isinstance(kind, dict):
         return {**kind, **fields}
@@ -88,26 +90,27 @@ class Frame:
 class Outcome:
     """What a run produced: trajectories, modes, events, summary and (over the bus) the frames."""
 
-    def __init__(self, sc: Scenario, t, x, v, a, mode, alpha, beta, events: list[dict], summary: dict,
-                 folder: Path | None, result: RunResult | None = None) -> None:
+    def __init__(self, sc: Scenario, t: np.ndarray, x: np.ndarray, v: np.ndarray, a: np.ndarray, mode: np.ndarray,
+                 alpha: np.ndarray, beta: np.ndarray, events: list[dict], summary: dict, folder: Path | None,
+                 result: RunResult | None = None) -> None:
         self.scenario, self.t, self.x, self.v, self.a = sc, t, x, v, a
         self.mode_codes, self.alpha, self.beta = mode, alpha, beta
         self.events_all, self.summary, self.folder, self.result = events, summary, folder, result
         self.dt = sc.dt
 
     @classmethod
-    def from_result(cls, r: RunResult, summary: dict, folder: Path | None) -> "Outcome":
+    def from_result(cls, r: RunResult, summary: dict, folder: Path | None) -> Outcome:
         return cls(r.scenario, r.t, r.x, r.v, r.a, r.mode, r.alpha, r.beta, r.events, summary, folder, r)
 
     @classmethod
-    def from_folder(cls, sc: Scenario, folder: Path) -> "Outcome":
+    def from_folder(cls, sc: Scenario, folder: Path) -> Outcome:
         """Read a run folder (trajectory.csv, events.jsonl, summary.json) written by any engine."""
         n1 = sc.platoon.followers + 1
         with (folder / "trajectory.csv").open() as f:
             rows = list(csv.DictReader(f))
         K = len(rows) // n1
 
-        def col(name, conv=float):
+        def col(name: str, conv: Callable[[str], Any] = float) -> np.ndarray:
             return np.array([conv(r[name]) for r in rows]).reshape(K, n1)
 
         events = [json.loads(line) for line in (folder / "events.jsonl").read_text().splitlines() if line]
@@ -191,7 +194,7 @@ class Run:
     """One scenario run that a test drives; see the module docstring."""
 
     def __init__(self, sc: Scenario, engine: str = "lockstep", folder: Path | None = None,
-                 faults: Iterable[dict] = (), timeout_s: float = 300.0) -> None:
+                 faults: Iterable[dict | FaultConfig] = (), timeout_s: float = 300.0) -> None:
         if engine not in ("lockstep", "twin"):
             raise ValueError(f"engine must be 'lockstep' or 'twin', not {engine!r}")
         faults = [fault(f) if isinstance(f, dict) else f.model_dump(mode="json", exclude_none=True) for f in faults]
@@ -239,9 +242,14 @@ class Run:
         if sup.status not in (None, 0):
             raise RuntimeError(f"ecu-sim run failed: {sup.reason}")
 
-    def step_to(self, t: float | None = None, *, step: int | None = None) -> "Run":
+    def step_to(self, t: float | None = None, *, step: int | None = None) -> Run:
         """Run up to (not including) time ``t`` s or ``step``; the run pauses there."""
-        k = step if step is not None else int(round(t / self.sc.dt))
+        if step is not None:
+            k = step
+        elif t is not None:
+            k = int(round(t / self.sc.dt))
+        else:
+            raise TypeError("step_to: give a time t (s) or a step")
         if k < self.k:
             raise ValueError(f"step {k} is in the past (the run is at step {self.k})")
         if k > self.steps:
@@ -253,7 +261,7 @@ class Run:
             self._check()
         return self
 
-    def inject(self, kind: str | dict, **fields) -> dict:
+    def inject(self, kind: str | dict, **fields: Any) -> dict:
         """A fault that starts now (at the paused step) unless it gives start/at_step; returns
         its description (index, kind, target, k0, k1) as in summary.json."""
         f = fault(kind, **fields)
@@ -283,6 +291,7 @@ class Run:
             self._closed = True
             if status != 0:
                 raise RuntimeError(f"ecu-sim run failed: {reason}")
+            assert self.folder is not None  # a lockstep run has one (__init__)
             self.outcome = Outcome.from_folder(self.sc, self.folder)
         return self.outcome
 
@@ -292,33 +301,37 @@ class Run:
             self._closed = True
             self._sup.finish()
 
-    def __enter__(self) -> "Run":
+    def __enter__(self) -> Run:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 
-def start(source, engine: str = "lockstep", folder: str | Path | None = None, faults: Iterable[dict] = (),
-          **overrides: Any) -> Run:
+def start(source: ScenarioSource, engine: str = "lockstep", folder: str | Path | None = None,
+          faults: Iterable[dict | FaultConfig] = (), **overrides: Any) -> Run:
     """Start a run: ``source`` a scenario file, mapping or Scenario; ``overrides`` replace its keys."""
     return Run(scenario(source, **overrides), engine, None if folder is None else Path(folder), faults)
 
 
+# pytest stays optional: the package works without it; only the fixture needs it
 try:
     import pytest
-except ImportError:  # the package works without pytest; only the fixture needs it
-    pytest = None
+except ImportError:
+    _HAVE_PYTEST = False
+else:
+    _HAVE_PYTEST = True
 
-if pytest is not None:
+if _HAVE_PYTEST:
 
     @pytest.fixture
-    def ecu_sim(tmp_path):
+    def ecu_sim(tmp_path: Path) -> Iterator[Callable[..., Run]]:
         """``ecu_sim(scenario, engine="lockstep", faults=[...], **overrides) -> Run``; every run is
         stopped at teardown (no process outlives the test)."""
         runs: list[Run] = []
 
-        def make(source, engine: str = "lockstep", faults: Iterable[dict] = (), **overrides) -> Run:
+        def make(source: ScenarioSource, engine: str = "lockstep", faults: Iterable[dict | FaultConfig] = (),
+                 **overrides: Any) -> Run:
             folder = tmp_path / f"run{len(runs)}"
             run = Run(scenario(source, **overrides), engine, folder, faults)
             runs.append(run)
