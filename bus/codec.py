@@ -29,6 +29,7 @@ from bus.protocol import E2E_PROFILE
 
 COUNTER = "Counter"
 CRC = "CRC"
+_ROLE_VALUE, _ROLE_CRC, _ROLE_COUNTER = 0, 1, 2
 
 
 # AUTOSAR E2E profile 2 as cantools.autosar computes it for an integer data ID
@@ -103,6 +104,14 @@ class Codec:
                 self._data_ids[m.name] = int(data_id)
             else:
                 self._data_ids[m.name] = None
+        #: per message, what encode fills in for each signal, in order: (name, minimum, maximum, role)
+        self._layout: dict[str, tuple[Message, int | None, tuple[tuple[str, float | None, float | None, int], ...]]] = {
+            m.name: (m, self._data_ids[m.name],
+                     tuple((sig.name, sig.minimum, sig.maximum,
+                            _ROLE_CRC if sig.name == CRC else _ROLE_COUNTER if sig.name == COUNTER else _ROLE_VALUE)
+                           for sig in m.signals))
+            for m in db.messages}
+        self._last: tuple[can.Message, Decoded] | None = None  # decode's answer for the last frame object
 
     @classmethod
     def load(cls, path: str | Path) -> Codec:
@@ -138,23 +147,30 @@ class Codec:
 
     def encode_payload(self, name: str, values: Mapping[str, float], counter: int | None = None) -> bytes:
         """The frame's data bytes; see :meth:`encode`."""
-        message = self.message(name)
-        data_id = self._data_ids[name]
+        try:
+            message, data_id, layout = self._layout[name]
+        except KeyError:
+            raise UnknownMessage(f"no message {name!r} in the DBC") from None
         if data_id is not None and counter is None:
             raise E2EError(f"{name} is E2E protected: pass counter=")
         data: dict[str, float | int | str] = {}
-        for sig in message.signals:
-            if sig.name == CRC and data_id is not None:
-                data[CRC] = 0  # filled in by the E2E protection below
-            elif sig.name == COUNTER and counter is not None:
-                data[COUNTER] = int(counter) % 16
-            elif sig.name in values:
-                data[sig.name] = _saturate(values[sig.name], sig.minimum, sig.maximum, name, sig.name)
+        taken = 0  # how many of ``values`` were used
+        for sig, lo, hi, role in layout:
+            if role == _ROLE_CRC and data_id is not None:
+                data[sig] = 0  # filled in by the E2E protection below
+            elif role == _ROLE_COUNTER and counter is not None:
+                data[sig] = int(counter) % 16
             else:
-                raise CodecError(f"{name}: missing signal {sig.name!r}")
-        unknown = set(values) - set(data) - {CRC, COUNTER}
-        if unknown:
-            raise CodecError(f"{name}: unknown signal(s) {sorted(unknown)}")
+                try:
+                    value = values[sig]
+                except KeyError:
+                    raise CodecError(f"{name}: missing signal {sig!r}") from None
+                data[sig] = _saturate(value, lo, hi, name, sig)
+                taken += 1
+        if taken != len(values):
+            unknown = set(values) - set(data) - {CRC, COUNTER}
+            if unknown:
+                raise CodecError(f"{name}: unknown signal(s) {sorted(unknown)}")
         # strict range checks are done above (saturation) and every signal is present
         payload = message.encode(data, scaling=True, strict=False)
         if data_id is not None:
@@ -170,14 +186,20 @@ class Codec:
         is required (Counter = counter % 16) and the CRC is computed here;
         for other messages with a Counter signal, ``counter`` is optional.
         """
-        message = self.message(name)
-        return can.Message(arbitration_id=message.frame_id, is_extended_id=False,
-                           data=self.encode_payload(name, values, counter), dlc=message.length)
+        payload = self.encode_payload(name, values, counter)
+        message = self._layout[name][0]
+        return can.Message(arbitration_id=message.frame_id, is_extended_id=False, data=payload, dlc=message.length)
 
     # ---- decode ---------------------------------------------------------
 
     def decode(self, msg: can.Message, decode_choices: bool = False) -> Decoded:
-        """Decode a received frame; ``e2e_ok`` is the profile 2 CRC check result."""
+        """Decode a received frame; ``e2e_ok`` is the profile 2 CRC check result.
+
+        The answer for the last frame object is kept: in one process (the frame engine) every
+        reader of a frame is handed the same object."""
+        last = self._last
+        if last is not None and last[0] is msg and not decode_choices:
+            return last[1]
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             raise UnknownMessage(f"not a DBC frame: {msg}")
         message = self._by_id.get(msg.arbitration_id)
@@ -192,7 +214,10 @@ class Codec:
         data_id = self._data_ids[message.name]
         e2e_ok = None if data_id is None else profile2_crc(data, data_id) == data[0]
         counter = signals.get(COUNTER)
-        return Decoded(message.name, signals, None if counter is None else int(counter), e2e_ok)
+        decoded = Decoded(message.name, signals, None if counter is None else int(counter), e2e_ok)
+        if not decode_choices:
+            self._last = (msg, decoded)
+        return decoded
 
     # ---- quantisation ---------------------------------------------------
 
