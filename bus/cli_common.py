@@ -19,7 +19,7 @@ from can.util import cast_from_string
 from bus.errors import BusLost, BusUnavailable, EcuSimError
 from bus.factory import BusSpec
 from bus.factory import open_bus as factory_open
-from bus.hub import DEFAULT_CHANNEL, DEFAULT_PORT
+from bus.hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT
 
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "platoon.dbc"
 
@@ -104,7 +104,7 @@ def open_bus(cfg: BusSpec, timeout: float = 5.0, **overrides: Any) -> can.BusABC
 def describe(cfg: BusSpec) -> str:
     """Where the bus is, for the tools' one-line banner: ``vcan0 (hub 127.0.0.1:29536)``."""
     if cfg.interface in ("hub", "socketcand"):
-        host = cfg.options.get("host", "127.0.0.1")
+        host = cfg.options.get("host", DEFAULT_HOST)
         port = cfg.options.get("port", DEFAULT_PORT)
         return f"{channel_name(cfg)} ({cfg.interface} {host}:{port})"
     return f"{channel_name(cfg)} (interface {cfg.interface})"

@@ -37,6 +37,7 @@ import yaml
 
 from bus import loss as bus_loss
 from bus.errors import ConfigError as CliError
+from bus.errors import RunError
 from bus.protocol import MODE_NAMES, Mode
 from ecusim import analysis
 from ecusim.metrics import summary, trajectory_csv
@@ -266,7 +267,7 @@ def run_twin_tasks(tasks: list[tuple], codec, jobs: int,
     return out
 
 
-class LockstepFailed(RuntimeError):
+class LockstepFailed(RunError):
     """A lockstep run over the bus did not complete."""
 
 

@@ -23,7 +23,7 @@ from bus.channel import ChannelCore
 from bus.codec import Codec
 from bus.errors import BusLost, HubError
 from bus.factory import BusSpec, open_bus
-from bus.hub import Hub
+from bus.hub import DEFAULT_CHANNEL, Hub
 from bus.protocol import END_OF_RUN
 from bus.recorder import Recorder
 from bus.stats import DEFAULT_BITRATE, analyze_log, dbc_bitrate, frame_bits, message_names
@@ -136,7 +136,7 @@ def run_recorder(sc: Scenario, spec: BusSpec, codec: Codec, path: Path, report: 
     end_id, end_data = end.arbitration_id, bytes(end.data)
     bits_of = {(dlc, ext): frame_bits(dlc, ext) for dlc in range(9) for ext in (False, True)}
     bus = open_bus(spec)
-    rec = Recorder(None, path, channel=spec.channel or "vcan0")
+    rec = Recorder(None, path, channel=spec.channel or DEFAULT_CHANNEL)
     bits, step, next_report = 0, 0, 0.0
     try:
         report("ready", node="recorder")

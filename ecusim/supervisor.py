@@ -37,7 +37,7 @@ from typing import Any
 from bus.codec import Codec
 from bus.errors import BusError, RunError
 from bus.factory import BusSpec, open_bus
-from bus.hub import check_host
+from bus.hub import DEFAULT_HOST, DEFAULT_PORT, check_host
 from bus.protocol import PROCESS_KINDS
 from bus.stats import frame_bits
 from ecusim import params, roles
@@ -233,9 +233,9 @@ class Supervisor:
         if self.sc.bus.interface != "hub":
             open_bus(self.bus_cfg, timeout=3.0).shutdown()  # a bus that is not there: one clear line
             return
-        host = self.sc.bus.options.get("host", "127.0.0.1")
+        host = self.sc.bus.options.get("host", DEFAULT_HOST)
         check_host(host, allow_remote=False)
-        hub = self._spawn("hub", roles.run_hub, host, int(self.sc.bus.options.get("port", 29536)))
+        hub = self._spawn("hub", roles.run_hub, host, int(self.sc.bus.options.get("port", DEFAULT_PORT)))
         self._wait_ready(["hub"])
         self.bus_cfg = params.bus_spec(self.sc, port=hub.last["port"])
         self.events.append({"t_wall": self._wall(), "event": "bus_start", "port": hub.last["port"],
@@ -516,7 +516,7 @@ class Supervisor:
             summary["run"]["hub"]["dropped"] = sum(c.get("dropped", 0) for c in st.get("channels", {}).values())
         log_path = self.folder / "bus.log"
         if log_path.is_file():
-            lockstep = self.sc.timing.mode == "lockstep"
+            lockstep = not params.timing(self.sc).realtime
             sim = summary.get("sim_time_s") if lockstep else None
             summary["bus"] = roles.bus_summary(log_path, self.codec, sim)
         path.write_text(json.dumps(summary, indent=2) + "\n")

@@ -8,8 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
+from bus.errors import ConfigError
 
-class ProfileError(ValueError):
+
+class ProfileError(ConfigError, ValueError):
     """The leader profile file is missing or malformed."""
 
 
