@@ -173,4 +173,4 @@ def run(args: argparse.Namespace) -> int:
         return run_on_bus(TOOL, cfg, args.open_timeout, start, f"listening on {describe(cfg)}, {bitrate} bit/s nominal")
     except ToolError as exc:
         report_error(TOOL, str(exc))
-        return exc.code
+        return exc.exit_status

@@ -23,7 +23,8 @@ import numpy as np
 
 from bus import loss
 from bus.codec import Codec
-from bus.protocol import COUNTER_MODULO, END_OF_RUN
+from bus.core import FrameCore
+from bus.protocol import END_OF_RUN, counter_of
 
 
 class ChannelFaults(Protocol):
@@ -44,7 +45,7 @@ class ChannelFaults(Protocol):
         ...
 
 
-class ChannelCore:
+class ChannelCore(FrameCore):
     def __init__(self, codec: Codec, channel: loss.Channel, followers: int,
                  plan: ChannelFaults | None = None) -> None:
         self.codec = codec
@@ -92,7 +93,7 @@ class ChannelCore:
             if j == 0:
                 self.leader_next = entry  # the plant sends it just before SIM_Sync(k)
             elif self.k is not None:
-                if d.e2e_ok and d.counter != self.k % COUNTER_MODULO:
+                if d.e2e_ok and d.counter != counter_of(self.k):
                     return []  # a valid BSM of an earlier step: late
                 self.bsm[j] = entry
                 if len(self.bsm) == self.expected:

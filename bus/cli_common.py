@@ -16,7 +16,7 @@ from typing import Any
 import can
 from can.util import cast_from_string
 
-from bus.errors import BusLost, BusUnavailable, EcuSimError
+from bus.errors import BusLost, BusUnavailable, EcuSimError, exit_status
 from bus.factory import BusSpec
 from bus.factory import open_bus as factory_open
 from bus.hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT
@@ -29,7 +29,7 @@ class ToolError(EcuSimError):
 
     def __init__(self, message: str, code: int = 2) -> None:
         super().__init__(message)
-        self.code = self.exit_status = code
+        self.exit_status = code
 
 
 @dataclass(frozen=True)
@@ -98,7 +98,8 @@ def open_bus(cfg: BusSpec, timeout: float = 5.0, **overrides: Any) -> can.BusABC
     try:
         return factory_open(cfg, timeout=timeout, **overrides)
     except BusUnavailable as exc:
-        raise ToolError(str(exc).strip().splitlines()[0] if str(exc).strip() else "bus unavailable", code=1) from None
+        raise ToolError(str(exc).strip().splitlines()[0] if str(exc).strip() else "bus unavailable",
+                        code=exc.exit_status) from None
 
 
 def describe(cfg: BusSpec) -> str:
@@ -188,7 +189,7 @@ def run_on_bus(tool: str, cfg: BusSpec, open_timeout: float,
                 go(signals.event)
             except bus_lost_types() as exc:
                 report_error(tool, one_line(exc))
-                return 1
+                return exit_status(exc) or BusLost.exit_status  # (a python-can error: the bus went away)
             except BrokenPipeError:
                 return stdout_gone()
         finally:

@@ -24,8 +24,8 @@ from cantools.database.conversion import LinearConversion
 from cantools.typechecking import SignalValueType
 from crccheck.crc import Crc8Autosar
 
-from bus.errors import CodecError, E2EError, UnknownMessage
-from bus.protocol import E2E_PROFILE
+from bus.errors import CodecError, DbcError, E2EError, UnknownMessage
+from bus.protocol import E2E_PROFILE, counter_of
 
 COUNTER = "Counter"
 CRC = "CRC"
@@ -97,10 +97,10 @@ class Codec:
             if _attribute(m, "E2EProfile") == E2E_PROFILE:
                 names = {s.name for s in m.signals}
                 if m.length < 2 or CRC not in names or COUNTER not in names:
-                    raise CodecError(f"{m.name}: E2E protected but lacks CRC/Counter or is shorter than 2 bytes")
+                    raise DbcError(f"{m.name}: E2E protected but lacks CRC/Counter or is shorter than 2 bytes")
                 data_id = _attribute(m, "E2EDataID")
                 if data_id is None:  # no value and no definition with a default
-                    raise CodecError(f"{m.name}: E2E protected but has no E2EDataID attribute")
+                    raise DbcError(f"{m.name}: E2E protected but has no E2EDataID attribute")
                 self._data_ids[m.name] = int(data_id)
             else:
                 self._data_ids[m.name] = None
@@ -119,10 +119,10 @@ class Codec:
         try:
             db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
         except FileNotFoundError:
-            raise CodecError(f"DBC file not found: {path}") from None
+            raise DbcError(f"DBC file not found: {path}") from None
         except Exception as exc:  # cantools raises several parse/consistency error types
             detail = " ".join(str(exc).split())[:200]
-            raise CodecError(f"cannot load DBC file {path}: {type(exc).__name__}: {detail}") from None
+            raise DbcError(f"cannot load DBC file {path}: {type(exc).__name__}: {detail}") from None
         # database_format="dbc" always gives a CAN database (the union covers the diagnostics formats)
         return cls(cast(Database, db))
 
@@ -159,7 +159,7 @@ class Codec:
             if role == _ROLE_CRC and data_id is not None:
                 data[sig] = 0  # filled in by the E2E protection below
             elif role == _ROLE_COUNTER and counter is not None:
-                data[sig] = int(counter) % 16
+                data[sig] = counter_of(int(counter))
             else:
                 try:
                     value = values[sig]

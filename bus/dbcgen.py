@@ -33,6 +33,7 @@ from cantools.typechecking import Choices
 
 from bus.protocol import (
     BITRATE,
+    COUNTER_BITS,
     CYCLE_TIME_MS,
     E2E_ID_V2V_BASE,
     E2E_PROFILE,
@@ -50,6 +51,8 @@ from bus.protocol import (
     MODE_CHOICES,
     MONITOR_CHOICES,
     PHASE_CHOICES,
+    STEP_BITS,
+    STEP_LOW_BITS,
     v2v_rx_id,
 )
 
@@ -106,7 +109,7 @@ def _e2e_header(receivers: Sequence[str]) -> list[Signal]:
     return [
         _sig("CRC", 0, 8, receivers=receivers,
              comment="AUTOSAR E2E profile 2 CRC-8 (0x2F) over bytes 1.. and the E2EDataID"),
-        _sig("Counter", 8, 4, receivers=receivers, comment="E2E alive counter, step modulo 16"),
+        _sig("Counter", 8, COUNTER_BITS, receivers=receivers, comment="E2E alive counter, step modulo 16"),
     ]
 
 
@@ -143,10 +146,10 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
 
     messages = [
         _message(ID_SIM_SYNC, "SIM_Sync", 4, "PLANT",
-                 [_sig("Step", 0, 32, receivers=["CHANNEL", *ecus], comment="Step index k")],
+                 [_sig("Step", 0, STEP_BITS, receivers=["CHANNEL", *ecus], comment="Step index k")],
                  "Step clock: the plant's sensor frames for step k are complete"),
         _message(ID_CHAN_DONE, "CHAN_Done", 6, "CHANNEL", [
-            _sig("Step", 0, 32, receivers=["PLANT"], comment="Step index k"),
+            _sig("Step", 0, STEP_BITS, receivers=["PLANT"], comment="Step index k"),
             _sig("Delivered", 32, 8, receivers=["PLANT"], comment="V2V_Rx frames sent in step k"),
             _sig("Dropped", 40, 8, receivers=["PLANT"], comment="V2V links dropped in step k"),
         ], "Channel emulator finished step k"),
@@ -156,7 +159,7 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
             _sig("Phase", 16, 8, receivers=["CHANNEL", *ecus], choices=PHASE_CHOICES),
             _sig("Target", 24, 16, receivers=["CHANNEL", *ecus],
                  comment="Vehicle (0 = channel node), 0xF000 + i = a message of vehicle i, 0xFFFF = all"),
-            _sig("Step", 40, 16, receivers=["CHANNEL", *ecus], comment="Low 16 bits of the step index"),
+            _sig("Step", 40, STEP_LOW_BITS, receivers=["CHANNEL", *ecus], comment="Low 16 bits of the step index"),
         ], "Test bench: a scripted fault starts or ends with step k (sent before SIM_Sync(k))",
             send_type="Spontaneous"),
     ]
@@ -199,11 +202,11 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
             _sig("Mode", 0, 3, receivers=["PLANT"], choices=MODE_CHOICES, comment="Active controller"),
             _sig("Alpha", 3, 1, receivers=["PLANT"], comment="Fresh valid V2V frame from i-1"),
             _sig("Beta", 4, 1, receivers=["PLANT"], comment="Fresh valid V2V frame from i-2"),
-            _sig("Counter", 8, 4, receivers=["PLANT"], comment="Alive counter, step modulo 16"),
+            _sig("Counter", 8, COUNTER_BITS, receivers=["PLANT"], comment="Alive counter, step modulo 16"),
             _sig("SpacingError", 16, 16, signed=True, scale=0.01, unit="m", receivers=["PLANT"]),
             _sig("RejectedFrames", 32, 8, receivers=["PLANT"],
                  comment="Frames rejected by counter/CRC/freshness in this step (saturating)"),
-            _sig("Step", 40, 16, receivers=["PLANT"], comment="Low 16 bits of the step index"),
+            _sig("Step", 40, STEP_LOW_BITS, receivers=["PLANT"], comment="Low 16 bits of the step index"),
             _sig("RadarHold", 56, 1, receivers=["PLANT"], comment="No fresh valid radar: range dead-reckoned"),
             _sig("EgoHold", 57, 1, receivers=["PLANT"], comment="No fresh ego frame: speed dead-reckoned"),
             _sig("Transfer", 58, 1, receivers=["PLANT"],
@@ -217,7 +220,7 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
         _sig("RejectedCmds", 24, 8, receivers=[], comment="Commands rejected by the E2E check in this step"),
         _sig("Applied", 32, 16, signed=True, scale=0.001, unit="m/s^2", receivers=[],
              comment="Acceleration applied over the step"),
-        _sig("Step", 48, 16, receivers=[], comment="Low 16 bits of the step index"),
+        _sig("Step", 48, STEP_LOW_BITS, receivers=[], comment="Low 16 bits of the step index"),
     ], "Plant's command monitor: sent for a vehicle whose command is missing, rejected or just restored",
         send_type="Spontaneous"))
 

@@ -5,10 +5,14 @@ Every error the project raises on purpose derives from :class:`EcuSimError`, who
 its status in one place (:func:`exit_status`).  The statuses:
 
 ====  ==========================================================================
- 2    bad input: a scenario, a DBC, a command line (:class:`ConfigError`)
- 1    the environment: a bus that is not there or went away, a hub that cannot
-      start, a run that failed (:class:`BusError`, :class:`RunError`)
+ 2    bad input: a scenario, a DBC, a command line (:class:`ConfigError`), an
+      address the hub cannot serve on (:class:`HubError`)
+ 1    the environment: a bus that is not there or went away, a run that failed
+      (:class:`BusError`, :class:`RunError`), a frame the DBC cannot represent
 ====  ==========================================================================
+
+The bus tools print their own name before the message (``ecu-sim dump: error: ...``, as
+can-utils do) but take the status from here too.
 """
 
 from __future__ import annotations
@@ -43,6 +47,10 @@ class E2EError(CodecError):
     """Misuse of end-to-end protection (e.g. no counter for a protected message)."""
 
 
+class DbcError(ConfigError, CodecError):
+    """A DBC file that cannot be read, or that does not fit the scenario."""
+
+
 class BusError(EcuSimError):
     """Something about the bus: it cannot be opened, or it went away."""
 
@@ -56,7 +64,10 @@ class BusLost(BusError, can.CanOperationError):
 
 
 class HubError(BusError):
-    """The hub cannot start (address in use, a remote address without --allow-remote)."""
+    """The hub cannot start on the address it was given (in use, or remote without
+    --allow-remote): the command line or the scenario has to change, so status 2."""
+
+    exit_status = 2
 
 
 class RunError(EcuSimError):

@@ -359,9 +359,8 @@ class HubBus(SocketCanDaemonBus):
                 if remaining <= 0:
                     return None, False
                 wait_ms = remaining * 1000.0
-            if not self._poll.poll(wait_ms) and wait_ms is not None:
-                if time.monotonic() >= deadline:  # type: ignore[operator]
-                    return None, False
+            if not self._poll.poll(wait_ms) and deadline is not None and time.monotonic() >= deadline:
+                return None, False
 
     def _lose(self, exc: BaseException | None) -> can.CanOperationError:
         if self._is_shutdown:

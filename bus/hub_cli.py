@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         asyncio.run(_serve(args))
     except HubError as exc:
         print(f"ecu-sim bus: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_status
     return 0
 
 

@@ -44,13 +44,21 @@ def v2v_rx_id(src: int, dst: int) -> int:
 
 #: SIM_Sync Step value that ends the run: every node exits
 END_OF_RUN = 0xFFFFFFFF
-COUNTER_MODULO = 16  # the 4-bit E2E alive counter
-STEP_LOW_MASK = 0xFFFF  # status and monitor frames carry the low 16 bits of the step
+STEP_BITS = 32  # SIM_Sync.Step, CHAN_Done.Step
+COUNTER_BITS = 4  # the E2E alive counter (and ECU_Status.Counter)
+COUNTER_MODULO = 1 << COUNTER_BITS
+STEP_LOW_BITS = 16  # status, monitor and fault frames carry the low 16 bits of the step
+STEP_LOW_MASK = (1 << STEP_LOW_BITS) - 1
 
 
 def counter_of(k: int) -> int:
-    """The alive counter of step k's frames."""
+    """The alive counter of step k's frames (AUTOSAR E2E profile 2: the counter wraps)."""
     return k % COUNTER_MODULO
+
+
+def counter_lag(counter: int, k: int) -> int:
+    """How many steps before step k a frame with this counter was sent (0..15, modulo the wrap)."""
+    return (k - counter) % COUNTER_MODULO
 
 
 # ---- end-to-end protection -----------------------------------------------------------------

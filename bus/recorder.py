@@ -151,4 +151,4 @@ def run(args: argparse.Namespace) -> int:
         return 0
     except ToolError as exc:
         report_error(TOOL, str(exc))
-        return exc.code
+        return exc.exit_status

@@ -14,13 +14,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from bus.protocol import COUNTER_MODULO
+from bus.protocol import counter_lag, counter_of
 
 
 @dataclass(frozen=True)
 class Lockstep:
     name = "lockstep"
     realtime = False
+    #: a command still missing when the step ends is not a deadline miss (the plant waited for it)
+    deadlines = False
     #: the ECU answers every step (nothing queues up but after a hang, which ``resume`` handles)
     newest_only = False
     #: the channel decides a step when every expected BSM is in
@@ -28,7 +30,7 @@ class Lockstep:
 
     def v2v_fresh(self, counter: int | None, k: int, age_s: float, used: int | None) -> bool:
         """A V2V frame received for step k is fresh: it carries step k-1's counter."""
-        return counter == (k - 1) % COUNTER_MODULO
+        return counter == counter_of(k - 1)
 
     def late_command(self, counter: int, k: int) -> bool:
         """A valid command of an earlier step is stale, never late (the plant waited for it)."""
@@ -42,6 +44,8 @@ class Realtime:
     period_s: float
     name = "realtime"
     realtime = True
+    #: a command still missing when the step ends missed its deadline
+    deadlines = True
     newest_only = True
 
     @property
@@ -56,11 +60,11 @@ class Realtime:
 
     def v2v_fresh(self, counter: int | None, k: int, age_s: float, used: int | None) -> bool:
         return (age_s <= self.max_age_s and counter is not None and counter != used
-                and (k - 1 - counter) % COUNTER_MODULO <= 1)
+                and counter_lag(counter, k) in (1, 2))
 
     def late_command(self, counter: int, k: int) -> bool:
         """A valid command of step k-1 that came after its deadline."""
-        return counter == (k - 1) % COUNTER_MODULO
+        return counter == counter_of(k - 1)
 
 
 Timing = Lockstep | Realtime

@@ -19,6 +19,7 @@ from typing import Protocol
 import can
 
 from bus.codec import Codec
+from bus.core import FrameCore
 from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, STEP_LOW_MASK, TRANSFER
 from bus.timing import Lockstep, Timing
 from ecu.controller import ControllerParams
@@ -48,7 +49,7 @@ class _Rx:
     stamp: float  # bus timestamp of the frame
 
 
-class EcuCore:
+class EcuCore(FrameCore):
     """Follower ``vehicle``'s ECU: decodes its frames by DBC name, runs the controller."""
 
     def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, timing: Timing = LOCKSTEP,
@@ -84,6 +85,11 @@ class EcuCore:
         """The connection was cut: what was received and not yet used is gone with it."""
         self.rx.clear()
         self.radar = self.ego = None
+
+    def resume(self, step: int) -> None:
+        """Continued after a hang: the steps before ``step`` are computed from the queued frames
+        but not answered (the plant has moved on)."""
+        self.answer_from = step
 
     def handle(self, frame: can.Message) -> list[can.Message]:
         """Take one received frame; return the frames to send (only on SIM_Sync)."""

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 
 import can
+import numpy as np
 
 from bus.errors import RunError
 from bus.timing import Realtime, Timing
@@ -40,7 +41,10 @@ class LockstepDriver:
         self.step_timeout, self.control, self.plan, self.report = step_timeout, control, plan, report
         #: steps before which the plant waits for the supervisor (process faults, a test's stops)
         self.pauses = set(pauses) | plan.process_edges()
-        self.jitter: list[float] = []
+
+    def summary(self, stepper: PlantStepper) -> dict | None:
+        """The summary.json ``timing`` section (none in lockstep)."""
+        return None
 
     def _pause(self, stepper: PlantStepper, control: Control) -> None:
         """Wait at step k for the supervisor: faults to add, more pauses, then ``go`` (or ``end``)."""
@@ -79,10 +83,18 @@ class LockstepDriver:
 
 
 class RealtimeDriver:
-    def __init__(self, timing: Realtime, report: Report) -> None:
-        self.period, self.report = timing.period_s, report
+    def __init__(self, timing: Realtime, report: Report, speedup: float) -> None:
+        self.period, self.report, self.speedup = timing.period_s, report, speedup
         #: how late each tick's SIM_Sync went out, s
         self.jitter: list[float] = []
+
+    def summary(self, stepper: PlantStepper) -> dict | None:
+        """The summary.json ``timing`` section: jitter of the ticks, deadline misses."""
+        ms = np.asarray(self.jitter) * 1000.0
+        jitter = {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)),
+                  "max": float(ms.max())} if len(ms) else {}
+        return {"mode": "realtime", "speedup": self.speedup, "period_ms": 1000 * self.period,
+                "jitter_ms": jitter, "deadline_misses": stepper.misses, "late_commands": stepper.late_cmds}
 
     def drive(self, stepper: PlantStepper, bus: can.BusABC, on_step: OnStep) -> None:
         """Reports ``clock`` (t0, period) first, so the supervisor can time process faults."""
@@ -107,9 +119,9 @@ class RealtimeDriver:
 Driver = LockstepDriver | RealtimeDriver
 
 
-def driver(timing: Timing, plan: FaultPlan, report: Report, *, step_timeout: float = 10.0,
+def driver(timing: Timing, plan: FaultPlan, report: Report, *, step_timeout: float = 10.0, speedup: float = 1.0,
            control: Control | None = None, pauses: set[int] | frozenset[int] = frozenset()) -> Driver:
-    """The step clock for this timing."""
+    """The step clock for this timing (the one place that picks by the timing's kind)."""
     if isinstance(timing, Realtime):
-        return RealtimeDriver(timing, report)
+        return RealtimeDriver(timing, report, speedup)
     return LockstepDriver(step_timeout, control, plan, set(pauses), report)

@@ -610,7 +610,7 @@ def run(args: argparse.Namespace) -> int:
         results, shows = compute(cases, seeds, codec, args, runs_dir)
     except LockstepFailed as exc:
         print(f"ecu-sim compare: lockstep run failed: {exc}", file=sys.stderr)
-        return 1
+        return exc.exit_status
     results["command"] = command_line(args)
     results["wall_s"] = round(time.perf_counter() - t0, 1)
     written = report.write_report(_round(results), shows, out)

@@ -10,7 +10,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from bus.protocol import MODE_NAMES, Mode
+from bus.protocol import FAULT, MODE_NAMES, Mode
 from ecusim.scenario import Scenario
 
 
@@ -44,7 +44,7 @@ class Display:
                 modes.append(f"{i}:{mode.name} ", style=self.COLORS[mode])
             else:
                 name = MODE_NAMES.get(m, "?")
-                modes.append(f"{i}:{name} ", style="bold magenta" if name == "FAULT" else "white")
+                modes.append(f"{i}:{name} ", style="bold magenta" if m == FAULT else "white")
         t.add_row(modes)
         return t
 

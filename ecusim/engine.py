@@ -108,7 +108,7 @@ class FrameEngine:
             self.state[i] = state
             if before == "hung" and state != "hung":  # continued: it reads its backlog first
                 core = self.ecus[i]
-                core.answer_from = k
+                core.resume(k)
                 backlog, self.held[i] = self.held[i], []
                 for frame in backlog:
                     core.handle(frame)  # (nothing is answered before answer_from)

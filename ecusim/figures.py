@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bus.protocol import FAULT, NO_STATUS, Mode  # noqa: E402
+from bus.protocol import FAULT, MODE_NAMES, NO_STATUS, Mode  # noqa: E402
 from ecusim.result import RunResult  # noqa: E402
 
 
@@ -67,7 +67,7 @@ def write_figures(r: RunResult, folder: Path) -> list[Path]:
     ax.set_ylabel("follower i")
     ax.set_xlabel("t [s]")
     legend = [(m.value, m.name) for m in Mode] + [(shade, name) for shade, code, name in
-                                                  ((4, FAULT, "FAULT"), (5, NO_STATUS, "NONE"))
+                                                  ((4, FAULT, MODE_NAMES[FAULT]), (5, NO_STATUS, MODE_NAMES[NO_STATUS]))
                                                   if np.any(codes == code)]
     handles = [matplotlib.patches.Patch(color=colors(shade), label=name) for shade, name in legend]
     ax.legend(handles=handles, ncol=len(legend), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 1.25))

@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import can
-import numpy as np
 
 from bus.channel import ChannelCore
 from bus.codec import Codec
@@ -27,7 +26,6 @@ from bus.hub import DEFAULT_CHANNEL, Hub
 from bus.protocol import END_OF_RUN
 from bus.recorder import Recorder
 from bus.stats import DEFAULT_BITRATE, analyze_log, dbc_bitrate, frame_bits, message_names
-from bus.timing import Realtime
 from ecu.node import EcuCore
 from ecusim import params
 from ecusim.clock import EndRequested, StepTimeout, driver
@@ -188,13 +186,6 @@ def bus_summary(log_path: Path, codec: Codec, sim_time_s: float | None = None) -
     return d
 
 
-def _percentiles_ms(xs: list[float]) -> dict:
-    if not xs:
-        return {}
-    a = np.asarray(xs) * 1000.0
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
-
-
 def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: Report = print_report,
               step_timeout: float = 10.0, progress_every_s: float = 0.2, figures: bool = True,
               control: Control | None = None, injected: Injected = (), pauses: Iterable[int] = ()) -> int:
@@ -204,7 +195,8 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
     process-fault edge of its plan, and waits there for the supervisor's ``go``."""
     timing, plan = params.timing(sc), plan_for(sc, injected)
     stepper = PlantStepper(codec, params.plant_params(sc), plan, timing)
-    clock = driver(timing, plan, report, step_timeout=step_timeout, control=control, pauses=set(pauses))
+    clock = driver(timing, plan, report, step_timeout=step_timeout, speedup=sc.timing.speedup, control=control,
+                   pauses=set(pauses))
     bus = open_bus(spec)
     listen(bus, stepper.listen)
     status, error = EXIT_OK, None
@@ -240,10 +232,9 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
         result = RunResult.of(sc, stepper.recording(wall))
         extra: dict[str, Any] = {"engine": timing.name, "complete": status == EXIT_OK, "error": error,
                                  "rejected_commands": stepper.rejected_cmds, "stale_commands": stepper.stale_cmds}
-        if isinstance(timing, Realtime):
-            extra["timing"] = {"mode": "realtime", "speedup": sc.timing.speedup, "period_ms": 1000 * timing.period_s,
-                               "jitter_ms": _percentiles_ms(clock.jitter), "deadline_misses": stepper.misses,
-                               "late_commands": stepper.late_cmds}
+        timing_summary = clock.summary(stepper)
+        if timing_summary is not None:
+            extra["timing"] = timing_summary
         summary = write_run(result, folder, extra=extra)
         if figures and len(result.t):
             from ecusim.figures import write_figures  # noqa: PLC0415 - matplotlib, an optional heavy import

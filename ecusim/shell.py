@@ -24,6 +24,7 @@ from typing import Any, Protocol
 
 import can
 
+from bus.core import FrameCore
 from bus.errors import BusLost
 from bus.factory import BusSpec, open_bus
 from bus.timing import Timing
@@ -87,18 +88,6 @@ class Control:
             return {"op": "end"}
 
 
-class Core(Protocol):
-    """A node's frame core, as the shell drives it."""
-
-    listen: list[int]
-    id_sync: int
-    ended: bool
-
-    def handle(self, frame: can.Message) -> list[can.Message]: ...
-
-    def bus_off(self) -> None: ...
-
-
 class FaultSink(Protocol):
     def add(self, fault: Any, now: int | None = None) -> Any: ...
 
@@ -106,7 +95,7 @@ class FaultSink(Protocol):
 class Shell:
     """A node's process shell: its bus connection, its core and its control pipe."""
 
-    def __init__(self, spec: BusSpec, core: Core, report: Report, name: str, control: Control | None,
+    def __init__(self, spec: BusSpec, core: FrameCore, report: Report, name: str, control: Control | None,
                  plan: FaultSink | None = None) -> None:
         self.spec, self.core, self.report, self.name, self.control = spec, core, report, name, control
         self.plan = plan
@@ -125,7 +114,7 @@ class Shell:
                 self.plan.add(msg["fault"], msg["now"])
             return True
         if op == "resume":  # continued after a hang: do not answer the steps it slept through
-            self.core.answer_from = int(msg["step"])  # type: ignore[attr-defined]  # ECU cores only
+            self.core.resume(int(msg["step"]))
             return True
         return False
 
@@ -149,7 +138,7 @@ class Shell:
         return True
 
 
-def serve(spec: BusSpec, core: Core, timing: Timing, report: Report, name: str, control: Control | None = None,
+def serve(spec: BusSpec, core: FrameCore, timing: Timing, report: Report, name: str, control: Control | None = None,
           plan: FaultSink | None = None, deadline_s: float | None = None) -> int:
     """recv -> handle -> send until the end of the run.
 
@@ -170,7 +159,7 @@ def serve(spec: BusSpec, core: Core, timing: Timing, report: Report, name: str, 
 
         def emit(out: list[can.Message]) -> None:
             nonlocal seq
-            delay = getattr(core, "delay_s", 0.0)
+            delay = core.delay_s
             if delay > 0 and len(out) > 1:  # hold the forwards back, report CHAN_Done now
                 seq += 1
                 heapq.heappush(delayed, (time.monotonic() + delay, seq, out[:-1]))
@@ -189,8 +178,8 @@ def serve(spec: BusSpec, core: Core, timing: Timing, report: Report, name: str, 
                 sh.send(heapq.heappop(delayed)[2])
             if close_at is not None and time.monotonic() >= close_at:
                 close_at = None
-                if getattr(core, "open", False):
-                    emit(core.close())  # type: ignore[attr-defined]  # the channel core
+                if core.open:
+                    emit(core.close())
             if (frame is None or frame.arbitration_id == sync_id) and not sh.check_control():
                 return EXIT_OK
             if frame is None:
@@ -203,7 +192,7 @@ def serve(spec: BusSpec, core: Core, timing: Timing, report: Report, name: str, 
                     more = handle(nxt)
                     if more:
                         out = more
-            if deadline_s is not None and frame.arbitration_id == sync_id and getattr(core, "open", False):
+            if deadline_s is not None and frame.arbitration_id == sync_id and core.open:
                 close_at = time.monotonic() + deadline_s
             if not out:
                 continue

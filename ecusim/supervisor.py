@@ -230,12 +230,13 @@ class Supervisor:
 
     def _start_bus(self) -> None:
         """The hub as the first forked node (no thread in this process before the forks)."""
-        if self.sc.bus.interface != "hub":
-            open_bus(self.bus_cfg, timeout=3.0).shutdown()  # a bus that is not there: one clear line
+        spec = self.bus_cfg
+        if spec.interface != "hub":
+            open_bus(spec, timeout=3.0).shutdown()  # a bus that is not there: one clear line
             return
-        host = self.sc.bus.options.get("host", DEFAULT_HOST)
+        host = spec.options.get("host", DEFAULT_HOST)
         check_host(host, allow_remote=False)
-        hub = self._spawn("hub", roles.run_hub, host, int(self.sc.bus.options.get("port", DEFAULT_PORT)))
+        hub = self._spawn("hub", roles.run_hub, host, int(spec.options.get("port", DEFAULT_PORT)))
         self._wait_ready(["hub"])
         self.bus_cfg = params.bus_spec(self.sc, port=hub.last["port"])
         self.events.append({"t_wall": self._wall(), "event": "bus_start", "port": hub.last["port"],

@@ -25,7 +25,7 @@ from __future__ import annotations
 import time
 
 from bus.codec import Codec
-from bus.protocol import COUNTER_MODULO
+from bus.protocol import counter_of
 from ecusim.engine import FrameEngine, Progress
 from ecusim.faults import FaultPlan
 from ecusim.result import RunResult
@@ -60,7 +60,7 @@ class Twin(FrameEngine):
 
     def _to_cores(self, k: int) -> None:
         """Hand the V2V frames of fast step k-1 to the ECU cores, as the channel would have sent them."""
-        counter = (k - 1) % COUNTER_MODULO
+        counter = counter_of(k - 1)
         for i, core in self.ecus.items():
             for hop in (1, 2):
                 acc = self.rx[i][hop]

@@ -28,7 +28,7 @@ import can
 
 from bus import loss
 from bus.codec import Codec
-from bus.protocol import COUNTER_MODULO, END_OF_RUN, LEADER_MODE, NO_STATUS, STEP_LOW_MASK
+from bus.protocol import END_OF_RUN, LEADER_MODE, NO_STATUS, STEP_LOW_MASK, counter_of
 from bus.timing import Lockstep, Timing
 from plant.core import PlantCore
 from plant.fallback import OK, CommandMonitor, MonitorParams
@@ -197,7 +197,7 @@ class PlantStepper:
     def take_command(self, i: int, value: float, e2e_ok: bool, counter: int | None) -> None:
         """ECU_AccelCmd_i: applied if its E2E check passes and it is step k's (counter k mod 16)."""
         k = self.core.k
-        if e2e_ok and counter == k % COUNTER_MODULO:
+        if e2e_ok and counter == counter_of(k):
             self.u[i - 1] = value
         elif e2e_ok:
             if counter is not None and self.timing.late_command(counter, k):
@@ -251,7 +251,7 @@ class PlantStepper:
         k, c, plan, T, rec = self.core.k, self.core, self.plan, self.T, self.record
         rec.X[k] = c.x
         rec.V[k] = c.v
-        if self.timing.realtime:
+        if self.timing.deadlines:
             for i, ui in enumerate(self.u, start=1):
                 if ui is None and not (plan and plan.ecu_silent(i, k)):
                     self.misses += 1

@@ -111,3 +111,53 @@ def test_injected_fault_equal_in_both_engines():
     modes = twin.result().mode
     assert (modes[40:50, 2] == -2).all() and modes[50, 2] != -2  # NONE while hung (the plan's rule)
     assert np.count_nonzero(twin.result().delivered[60:65, :] == 0) > 0
+
+
+def test_every_fault_kind_is_in_the_schema_the_protocol_and_this_suite():
+    from typing import get_args
+
+    from bus.protocol import FAULT_KINDS
+    from ecusim.scenario import FaultConfig
+
+    union = get_args(FaultConfig)[0]
+    schema = {cls.model_fields["kind"].annotation.__args__[0] for cls in get_args(union)}
+    assert schema == set(FAULT_KINDS)
+    # every kind the in-process engines carry out is compared above (the other two need a bus or a clock)
+    assert {f["kind"] for f in FAULTS} == set(FAULT_KINDS) - {"v2v_delay", "babbling_node"}
+
+
+def _random_faults(rng: np.random.Generator) -> list[dict]:
+    """1-3 faults of random kinds, windows of 1-8 steps from step 0 on, some back to back; one
+    process fault per process (the schema refuses overlaps)."""
+    faults, taken = [], set()
+    k = int(rng.integers(0, 4))
+    for _ in range(int(rng.integers(1, 4))):
+        f = dict(FAULTS[int(rng.integers(len(FAULTS)))])
+        target = f.get("vehicle", f.get("node"))
+        if f["kind"] in ("ecu_crash", "ecu_hang", "ecu_restart", "node_bus_off"):
+            if target in taken:
+                continue
+            taken.add(target)
+        f["at_step"] = k
+        if f["kind"] != "ecu_crash":
+            f["steps"] = int(rng.integers(1, 9))
+            k += int(rng.integers(0, f["steps"] + 3))  # the next may start inside, at the end or after
+        faults.append(f)
+        if f["kind"] == "ecu_crash":
+            break
+    return faults
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_twin_equals_frame_engine_for_random_fault_mixes(seed):
+    rng = np.random.default_rng(seed)
+    loss = [{"model": "distance", "range_m": 40.0, "m": 3, "interference": 0.01, "interference_range_m": 100.0},
+            {"model": "bernoulli", "loss_1hop": 0.2}][seed % 2]
+    sc = testing.scenario(NGSIM, duration=3.0, seed=seed, platoon={"followers": 6}, controller={"L": 7.0},
+                          channel={"loss": loss}, faults=_random_faults(rng))
+    codec = Codec.load(sc.dbc)
+    engine = FrameEngine(sc, codec)
+    engine.step_to(engine.steps)
+    twin = Twin(sc, codec)
+    twin.step_to(twin.steps)
+    assert_same(twin.result(), engine.result())

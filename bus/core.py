@@ -1,0 +1,37 @@
+"""What every node's frame core offers the process shell that moves its frames (ecusim.shell)
+and the in-process frame engine (ecusim.engine): frames in, frames out, no I/O."""
+
+from __future__ import annotations
+
+import can
+
+
+class FrameCore:
+    """A node's pure core: ``handle`` takes one received frame and returns the frames to send."""
+
+    #: the standard IDs this node reads (its bus filters)
+    listen: list[int]
+    #: the ID of SIM_Sync (the shell takes control messages before each one)
+    id_sync: int
+    #: the end-of-run SIM_Sync was seen
+    ended: bool = False
+    #: s of wall clock the shell holds back all but the last of the frames just returned
+    delay_s: float = 0.0
+
+    def handle(self, frame: can.Message) -> list[can.Message]:
+        raise NotImplementedError
+
+    def bus_off(self) -> None:
+        """The connection was cut: what was received and not yet used is gone with it."""
+
+    def resume(self, step: int) -> None:
+        """Continued after a hang before ``step``: nothing is answered for the steps slept through."""
+
+    @property
+    def open(self) -> bool:
+        """A step is announced and not yet answered (real time: the shell may close it)."""
+        return False
+
+    def close(self) -> list[can.Message]:
+        """Answer the open step now with what arrived (its deadline passed)."""
+        return []
