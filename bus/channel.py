@@ -23,7 +23,8 @@ import numpy as np
 
 from bus import loss
 from bus.codec import Codec
-from bus.core import FrameCore
+from bus.core import REFUSED_LENGTH, FrameCore
+from bus.errors import CodecError
 from bus.protocol import END_OF_RUN, counter_of
 
 
@@ -48,6 +49,7 @@ class ChannelFaults(Protocol):
 class ChannelCore(FrameCore):
     def __init__(self, codec: Codec, channel: loss.Channel, followers: int,
                  plan: ChannelFaults | None = None) -> None:
+        super().__init__()
         self.codec = codec
         self.channel = channel
         self.plan = plan
@@ -88,7 +90,11 @@ class ChannelCore(FrameCore):
         if j is not None:
             # Position feeds the distance-dependent loss model, from valid BSMs only
             # (a corrupted one still occupies the medium and is forwarded).
-            d = self.codec.decode(frame)
+            try:
+                d = self.codec.decode(frame)
+            except CodecError:  # not the DBC's length: nothing to forward
+                self.refuse(REFUSED_LENGTH)
+                return []
             entry = (bytes(frame.data), float(d.signals["Position"]) if d.e2e_ok else None)
             if j == 0:
                 self.leader_next = entry  # the plant sends it just before SIM_Sync(k)
@@ -101,7 +107,11 @@ class ChannelCore(FrameCore):
             return []  # (an ECU's BSM after its step was decided is late: dropped)
         if fid != self.id_sync:
             return []
-        k = int(self.codec.decode(frame).signals["Step"])
+        try:
+            k = int(self.codec.decode(frame).signals["Step"])
+        except CodecError:
+            self.refuse(REFUSED_LENGTH)
+            return []
         # a new step while the last is open: some BSM never came (a late or dead ECU);
         # decide with what arrived, links from silent senders are not delivered
         out = self._decide() if self.k is not None else []

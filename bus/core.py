@@ -5,9 +5,16 @@ from __future__ import annotations
 
 import can
 
+#: why a frame was refused (summary.json ``refused_frames``)
+REFUSED_LENGTH = "length"  # its data length is not the DBC's for its ID
+REFUSED_VALUE = "value"  # a signal holds a value its code table does not have
+
 
 class FrameCore:
-    """A node's pure core: ``handle`` takes one received frame and returns the frames to send."""
+    """A node's pure core: ``handle`` takes one received frame and returns the frames to send.
+
+    A frame it cannot use is refused and counted by reason (``refused``), never an exception:
+    one foreign frame must not end a run."""
 
     #: the standard IDs this node reads (its bus filters)
     listen: list[int]
@@ -17,6 +24,12 @@ class FrameCore:
     ended: bool = False
     #: s of wall clock the shell holds back all but the last of the frames just returned
     delay_s: float = 0.0
+
+    def __init__(self) -> None:
+        self.refused: dict[str, int] = {}
+
+    def refuse(self, reason: str) -> None:
+        self.refused[reason] = self.refused.get(reason, 0) + 1
 
     def handle(self, frame: can.Message) -> list[can.Message]:
         raise NotImplementedError

@@ -19,7 +19,8 @@ from typing import Protocol
 import can
 
 from bus.codec import Codec
-from bus.core import FrameCore
+from bus.core import REFUSED_LENGTH, FrameCore
+from bus.errors import CodecError
 from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, STEP_LOW_MASK, TRANSFER
 from bus.timing import Lockstep, Timing
 from ecu.controller import ControllerParams
@@ -56,6 +57,7 @@ class EcuCore(FrameCore):
                  failsafe: FailSafeParams = DEFAULT_FAILSAFE, plan: EcuFaults | None = None) -> None:
         """``timing`` says which V2V frames are fresh; ``plan``: the run's fault plan (frame faults
         on this ECU's frames)."""
+        super().__init__()
         self.codec = codec
         self.vehicle = i = vehicle
         self.logic = EcuLogic(params, failsafe, vehicle, codec.quantizer(f"ECU_AccelCmd_{i}", "AccelCmd"))
@@ -96,15 +98,22 @@ class EcuCore(FrameCore):
         fid = frame.arbitration_id
         if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
             return []
-        if fid == self.id_radar:
-            self.radar = self.codec.decode(frame).signals
-        elif fid == self.id_ego:
-            self.ego = self.codec.decode(frame).signals
-        elif fid in self.id_rx:
-            d = self.codec.decode(frame)
-            self.deliver(self.id_rx[fid], float(d.signals["Accel"]), d.counter, bool(d.e2e_ok), frame.timestamp)
-        elif fid == self.id_sync:
-            k = self.codec.decode(frame).signals["Step"]
+        try:
+            if fid == self.id_radar:
+                self.radar = self.codec.decode(frame).signals
+            elif fid == self.id_ego:
+                self.ego = self.codec.decode(frame).signals
+            elif fid in self.id_rx:
+                d = self.codec.decode(frame)
+                self.deliver(self.id_rx[fid], float(d.signals["Accel"]), d.counter, bool(d.e2e_ok), frame.timestamp)
+            elif fid == self.id_sync:
+                k = self.codec.decode(frame).signals["Step"]
+            else:
+                return []
+        except CodecError:  # not the DBC's length for its ID
+            self.refuse(REFUSED_LENGTH)
+            return []
+        if fid == self.id_sync:
             self.sync_stamp = frame.timestamp
             if k == END_OF_RUN:
                 self.ended = True

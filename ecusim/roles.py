@@ -20,7 +20,7 @@ import can
 
 from bus.channel import ChannelCore
 from bus.codec import Codec
-from bus.errors import BusLost, HubError
+from bus.errors import BusLost, CodecError, HubError
 from bus.factory import BusSpec, open_bus
 from bus.hub import DEFAULT_CHANNEL, Hub
 from bus.protocol import END_OF_RUN
@@ -148,7 +148,10 @@ def run_recorder(sc: Scenario, spec: BusSpec, codec: Codec, path: Path, report: 
             if frame.arbitration_id == end_id:
                 if bytes(frame.data) == end_data:
                     break
-                step = int(codec.decode(frame).signals["Step"])
+                try:
+                    step = int(codec.decode(frame).signals["Step"])
+                except CodecError:  # a malformed SIM_Sync from someone else: recorded, not read
+                    pass
             if now() >= next_report:
                 next_report = now() + progress_every_s
                 report("bus", frames=rec.frames, bits=bits, step=step)
@@ -231,7 +234,8 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
         bus.shutdown()
         result = RunResult.of(sc, stepper.recording(wall))
         extra: dict[str, Any] = {"engine": timing.name, "complete": status == EXIT_OK, "error": error,
-                                 "rejected_commands": stepper.rejected_cmds, "stale_commands": stepper.stale_cmds}
+                                 "rejected_commands": stepper.rejected_cmds, "stale_commands": stepper.stale_cmds,
+                                 "refused_frames": {"plant": stepper.refused} if stepper.refused else {}}
         timing_summary = clock.summary(stepper)
         if timing_summary is not None:
             extra["timing"] = timing_summary

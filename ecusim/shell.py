@@ -197,11 +197,11 @@ def serve(spec: BusSpec, core: FrameCore, timing: Timing, report: Report, name: 
             if not out:
                 continue
             emit(out)
-        report("exit", node=name, reason="end of run")
+        report("exit", node=name, reason="end of run", refused=core.refused)
         return EXIT_OK
     except BusLost as exc:
         log.error("%s: bus lost: %s", name, exc)
-        report("exit", node=name, reason=f"bus lost: {exc}")
+        report("exit", node=name, reason=f"bus lost: {exc}", refused=core.refused)
         return EXIT_BUS_LOST
     finally:
         sh.bus.shutdown()

@@ -508,6 +508,13 @@ class Supervisor:
         if self.retired:
             summary["run"]["replaced_processes"] = [{"node": n.name, "pid": n.proc.pid, "exitcode": n.exitcode}
                                                     for n in self.retired]
+        refused = dict(summary.get("refused_frames") or {})  # the plant's, then every other node's
+        for n in [*self.retired, *self.nodes.values()]:
+            if n.last.get("refused"):
+                counts = refused.setdefault(n.name, {})
+                for reason, count in n.last["refused"].items():
+                    counts[reason] = counts.get(reason, 0) + count
+        summary["refused_frames"] = refused
         if self.plan:
             summary["faults"] = describe(self.plan)
         hub = self.nodes.get("hub")

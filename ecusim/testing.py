@@ -34,6 +34,7 @@ import yaml
 
 from bus.codec import Codec
 from bus.errors import CodecError
+from bus.factory import BusSpec
 from bus.protocol import MODE_NAMES
 from ecusim import params
 from ecusim.faults import describe
@@ -231,6 +232,14 @@ class Run:
                 raise
 
     # ---- driving -------------------------------------------------------------------------
+
+    @property
+    def bus(self) -> BusSpec:
+        """The bus the run's nodes are on (a lockstep run): open it with ``bus.factory.open_bus``
+        to send frames of your own, e.g. hostile ones, while the run is paused."""
+        if self.engine != "lockstep":
+            raise ValueError("a twin run has no bus")
+        return self._sup.bus_cfg
 
     @property
     def k(self) -> int:

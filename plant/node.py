@@ -28,7 +28,9 @@ import can
 
 from bus import loss
 from bus.codec import Codec
-from bus.protocol import END_OF_RUN, LEADER_MODE, NO_STATUS, STEP_LOW_MASK, counter_of
+from bus.core import REFUSED_LENGTH, REFUSED_VALUE
+from bus.errors import CodecError
+from bus.protocol import END_OF_RUN, LEADER_MODE, MODE_CHOICES, NO_STATUS, STEP_LOW_MASK, counter_of
 from bus.timing import Lockstep, Timing
 from plant.core import PlantCore
 from plant.fallback import OK, CommandMonitor, MonitorParams
@@ -104,6 +106,7 @@ class PlantStepper:
         self.id_done = msg("CHAN_Done").frame_id
         self.links = loss.platoon_links(n)
         self.id_rx = {msg(f"V2V_Rx_{s}_{d}").frame_id: j for j, (s, d) in enumerate(self.links)}
+        self.rx_length = msg("V2V_Rx_0_1").length
         #: the frames this node reads (bus filters)
         self.listen = [*self.id_cmd, *self.id_status, self.id_done, *self.id_rx]
         self.rejected_cmds = 0  # commands that failed the E2E check
@@ -112,6 +115,7 @@ class PlantStepper:
         self.late_cmds = 0  # real time: commands that arrived after their step closed
         self.misses = 0  # real time: (step, vehicle) commands missing at the deadline
         self.record = StepRecord(self.steps, n, self.links, T)
+        self.refused: dict[str, int] = {}  # frames that could not be used, by reason (bus.core)
         self.events = self.record.events
         self.monitor_frames: list[can.Message] = []
         self._reset_step()
@@ -183,16 +187,28 @@ class PlantStepper:
         fid = frame.arbitration_id
         if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
             return
-        if fid in self.id_cmd:
-            d = self.codec.decode(frame)
-            self.take_command(self.id_cmd[fid], float(d.signals["AccelCmd"]), bool(d.e2e_ok), d.counter)
-        elif fid in self.id_status:
-            self.take_status(self.id_status[fid], self.codec.decode(frame).signals)
-        elif fid in self.id_rx:
-            self.record.D[self.core.k, self.id_rx[fid]] = True
-        elif fid == self.id_done:
-            if self.codec.decode(frame).signals["Step"] == self.core.k:
-                self.chan_done = True
+        try:
+            if fid in self.id_cmd:
+                d = self.codec.decode(frame)
+                self.take_command(self.id_cmd[fid], float(d.signals["AccelCmd"]), bool(d.e2e_ok), d.counter)
+            elif fid in self.id_status:
+                self.take_status(self.id_status[fid], self.codec.decode(frame).signals)
+            elif fid in self.id_rx:  # the channel delivered this link (a frame of the DBC's length)
+                if len(frame.data) != self.rx_length:
+                    raise CodecError("V2V_Rx: not the DBC's length")
+                self.record.D[self.core.k, self.id_rx[fid]] = True
+            elif fid == self.id_done:
+                if self.codec.decode(frame).signals["Step"] == self.core.k:
+                    self.chan_done = True
+        except CodecError:  # not the DBC's length for its ID
+            self.refuse(REFUSED_LENGTH)
+
+    def refuse(self, reason: str) -> None:
+        """A frame that cannot be used: counted; the first of each reason is an event."""
+        n = self.refused[reason] = self.refused.get(reason, 0) + 1
+        if n == 1:
+            k = self.core.k
+            self.events.append({"t": round(k * self.T, 6), "step": k, "event": "frame_refused", "reason": reason})
 
     def take_command(self, i: int, value: float, e2e_ok: bool, counter: int | None) -> None:
         """ECU_AccelCmd_i: applied if its E2E check passes and it is step k's (counter k mod 16)."""
@@ -215,6 +231,9 @@ class PlantStepper:
     def take_status(self, i: int, s: dict) -> None:
         """ECU_Status_i of step k (the first one counts; none from an ECU the plan says is silent)."""
         k, rec = self.core.k, self.record
+        if s["Mode"] not in MODE_CHOICES:  # a value ECU_Status's Mode table does not have
+            self.refuse(REFUSED_VALUE)
+            return
         if s["Step"] == k & STEP_LOW_MASK and rec.M[k, i] == LEADER_MODE and not (
                 self.plan and self.plan.ecu_silent(i, k)):
             rec.M[k, i] = s["Mode"]

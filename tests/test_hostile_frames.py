@@ -1,0 +1,122 @@
+"""Hostile frames: no frame ends a run or crashes a node.
+
+Any ID, any DLC, any payload handed to any node's frame core: no exception, and a frame whose
+length is not the DBC's for its ID is refused and counted (summary.json ``refused_frames``),
+so it changes nothing else. Over the real processes and the real hub, malformed frames sent
+by an outside client during a lockstep run leave the run complete and equal to the twin.
+"""
+
+import json
+from pathlib import Path
+
+import can
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bus.channel import ChannelCore
+from bus.codec import Codec
+from bus.factory import open_bus
+from ecu.node import EcuCore
+from ecusim import params, testing
+from ecusim.engine import FrameEngine
+from ecusim.metrics import trajectory_csv
+from ecusim.twin import run_twin
+from plant.node import PlantStepper
+
+ROOT = Path(__file__).resolve().parents[1]
+NGSIM = ROOT / "scenarios" / "ngsim.yaml"
+SC = testing.scenario(NGSIM, duration=2.0, platoon={"followers": 3})
+CODEC = Codec.load(SC.dbc)
+
+
+def _cores() -> tuple[EcuCore, ChannelCore, PlantStepper]:
+    ecu = EcuCore(CODEC, params.controller_params(SC), 2)
+    chan = ChannelCore(CODEC, params.channel(SC), SC.platoon.followers)
+    plant = PlantStepper(CODEC, params.plant_params(SC))
+    return ecu, chan, plant
+
+
+_ECU, _CHAN, _PLANT = _cores()
+IDS = sorted(set(_ECU.listen) | set(_CHAN.listen) | set(_PLANT.listen))
+
+#: a frame with one of the nodes' IDs (or any 11-bit ID), any DLC 0-8, any bytes, any flags
+FRAMES = st.builds(
+    lambda fid, data, ext, remote: can.Message(arbitration_id=fid, data=data, dlc=len(data), is_extended_id=ext,
+                                               is_remote_frame=remote),
+    st.one_of(st.sampled_from(IDS), st.integers(0, 0x7FF)), st.binary(max_size=8),
+    st.booleans(), st.booleans())
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(FRAMES, min_size=1, max_size=30))
+def test_no_frame_raises_in_any_core(batch):
+    ecu, chan, plant = _cores()
+    plant.begin()
+    for f in batch:
+        ecu.handle(f)
+        chan.handle(f)
+        plant.handle(f)
+    assert set(ecu.refused) | set(chan.refused) | set(plant.refused) <= {"length", "value"}
+
+
+def _short(frame_id: int, length: int) -> can.Message:
+    return can.Message(arbitration_id=frame_id, data=bytes(range(length)), is_extended_id=False)
+
+
+def test_wrong_length_frames_are_refused_and_change_nothing():
+    """Before every step, every node is handed a frame of each ID it reads, one byte short (or
+    one long for a 0..7-byte message): the run equals the clean one, and each is counted once."""
+    sc = testing.scenario(NGSIM, duration=3.0, platoon={"followers": 3})
+    codec = Codec.load(sc.dbc)
+    engine = FrameEngine(sc, codec)
+    bad = {}
+    for fid in {*engine.stepper.listen, *(i for node in engine.nodes for i in node.listen)}:
+        length = next(m.length for m in codec.db.messages if m.frame_id == fid)
+        bad[fid] = _short(fid, length - 1 if length > 1 else length + 1)
+    while not engine.done:
+        for f in bad.values():  # a foreign client's frames reach every node that reads the ID
+            if f.arbitration_id in engine.plant_reads:
+                engine.stepper.handle(f)
+            for j in engine.readers.get(f.arbitration_id, ()):
+                engine.nodes[j].handle(f)
+        engine.step()
+    dirty = engine.result()
+    clean = run_twin(sc, codec)
+    assert trajectory_csv(dirty) == trajectory_csv(clean)
+    assert (dirty.delivered == clean.delivered).all() and dirty.events[1:] == clean.events
+    steps = engine.steps
+    assert engine.stepper.refused == {"length": steps * len(set(engine.stepper.listen))}
+    for node in engine.nodes:
+        assert node.refused == {"length": steps * len(set(node.listen))}, node
+
+
+def test_status_with_a_mode_the_dbc_does_not_have_is_refused():
+    _, _, plant = _cores()
+    plant.begin()
+    f = CODEC.encode("ECU_Status_2", {"Mode": 5, "Alpha": 1, "Beta": 1, "SpacingError": 0.0, "RejectedFrames": 0,
+                                      "Step": 0, "RadarHold": 0, "EgoHold": 0, "Transfer": 0}, counter=0)
+    plant.handle(f)
+    assert plant.refused == {"value": 1} and plant.status_seen == 0
+    assert [e["event"] for e in plant.events] == ["frame_refused"]
+
+
+def test_malformed_frames_from_outside_do_not_end_a_lockstep_run(ecu_sim):
+    """A 1-byte PLANT_Radar_1, a 1-byte ECU_AccelCmd_3 and an 8-byte SIM_Sync from an outside
+    client while the run is paused: the run completes, equals the twin, counts them."""
+    run = ecu_sim(NGSIM, duration=3.0, platoon={"followers": 3})
+    run.step_to(1.0)
+    bus = open_bus(run.bus)
+    try:
+        for f in (_short(0x201, 1), _short(0x103, 1), _short(0x010, 8)):
+            bus.send(f)
+    finally:
+        bus.shutdown()
+    out = run.finish()
+    assert out.summary["complete"] is True
+    twin = testing.start(NGSIM, engine="twin", duration=3.0, platoon={"followers": 3}).finish()
+    assert (out.folder / "trajectory.csv").read_text() == trajectory_csv(twin.result)
+    refused = json.loads((out.folder / "summary.json").read_text())["refused_frames"]
+    assert refused["ecu1"] == {"length": 2}  # its radar and the SIM_Sync
+    assert refused["ecu2"] == refused["ecu3"] == {"length": 1}  # the SIM_Sync
+    assert refused["channel"] == {"length": 1}
+    assert refused["plant"] == {"length": 1}  # the command
