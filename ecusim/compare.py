@@ -214,7 +214,8 @@ def run_metrics(r, limit: float, band: tuple[float, float] | None) -> dict:
         out["mode_switches"].append(float(v["mode_switches"]))
         for mode, share in v["mode_occupancy"].items():
             out[f"occ_{mode}"].append(share)
-    out["saturation"] = np.mean(np.abs(r.a[:, 1:]) >= limit - 1e-9, axis=0).tolist() if len(r.t) else []
+    # the command received at the AccelCmd limit (the actuators may have applied less)
+    out["saturation"] = np.mean(np.abs(r.u[:, 1:]) >= limit - 1e-9, axis=0).tolist() if len(r.t) else []
     out["band_gain"] = band_gain(r, band)
     out["pdr"] = [link["pdr"] for link in s["links"]]
     out["leader_speed_std_mps"] = s["leader_speed_std_mps"]

@@ -166,4 +166,5 @@ def start(sc: Scenario) -> Start:
 def plant_params(sc: Scenario, st: Start | None = None) -> PlantParams:
     st = st if st is not None else start(sc)
     return PlantParams(x0=tuple(st.x0), v0=tuple(st.v0), leader_u=tuple(st.profile.commands().tolist()), T=sc.dt,
-                       vehicle_length=sc.platoon.vehicle_length, steps=st.steps, monitor=monitor_params(sc))
+                       vehicle_length=sc.platoon.vehicle_length, steps=st.steps, monitor=monitor_params(sc),
+                       accel_min=sc.platoon.accel_min, accel_max=sc.platoon.accel_max)

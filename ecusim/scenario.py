@@ -40,6 +40,11 @@ class PlatoonConfig(_Strict):
     initial_speed: Annotated[float, Field(ge=0)] | None = None
     #: initial x_{i-1} - x_i, m; null = h_d v0 + L (equilibrium, zero spacing error)
     initial_spacing: PosFloat | None = None
+    #: the followers' actuator limits, m/s^2 (null = none): the plant applies a command clamped to
+    #: [accel_min, accel_max]; -9 is an emergency stop (about 0.9 g, SUMO's emergencyDecel), +3 the
+    #: most a passenger car gives (SUMO's default accel is 2.6)
+    accel_min: Annotated[float, Field(lt=0, ge=-50)] | None = -9.0
+    accel_max: Annotated[float, Field(gt=0, le=50)] | None = 3.0
 
 
 class LeadInConfig(_Strict):

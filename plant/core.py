@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from plant.dynamics import integrate
+from plant.dynamics import integrate, integrate_forward
 from plant.sensors import radar
 
 
@@ -44,7 +44,7 @@ class PlantCore:
         """Integrate every vehicle over step k (eqs. 1-2); u[i-1] is follower i's applied acceleration."""
         T = self.T
         x, v = self.x, self.v
-        x[0], v[0] = integrate(x[0], v[0], self.leader_command(), T)
+        x[0], v[0] = integrate(x[0], v[0], self.leader_command(), T)  # the recorded leader, replayed
         for i, ui in enumerate(u, start=1):
-            x[i], v[i] = integrate(x[i], v[i], ui, T)
+            x[i], v[i] = integrate_forward(x[i], v[i], ui, T)  # a follower does not roll backwards
         self.k += 1

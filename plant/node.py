@@ -84,6 +84,8 @@ class PlantParams:
     vehicle_length: float
     steps: int
     monitor: MonitorParams = MonitorParams()
+    accel_min: float | None = None  # the followers' actuator limits, m/s^2 (None: none)
+    accel_max: float | None = None
 
     @property
     def followers(self) -> int:
@@ -116,6 +118,7 @@ class PlantStepper:
         self.misses = 0  # real time: (step, vehicle) commands missing at the deadline
         self.record = StepRecord(self.steps, n, self.links, T)
         self.refused: dict[str, int] = {}  # frames that could not be used, by reason (bus.core)
+        self.limited = [False] * n  # per follower: the last command was clamped to the actuator limits
         self.events = self.record.events
         self.monitor_frames: list[can.Message] = []
         self._reset_step()
@@ -285,7 +288,11 @@ class PlantStepper:
                     M[k, i] = NO_STATUS
                 elif k > 0:
                     M[k, i], AL[k, i], BE[k, i] = M[k - 1, i], AL[k - 1, i], BE[k - 1, i]
-        applied, ev = self.monitor.apply(k, self.u, c.v[1:])
+        u = self.u
+        lo, hi = self.params.accel_min, self.params.accel_max
+        if lo is not None or hi is not None:  # the actuators apply what they can
+            u = [self._limit(k, i, ui, lo, hi) for i, ui in enumerate(u, start=1)]
+        applied, ev = self.monitor.apply(k, u, c.v[1:])
         if ev:
             self.events.extend(ev)
         mon = self.monitor
@@ -302,6 +309,19 @@ class PlantStepper:
         rec.U[k, 1:] = [NAN if ui is None else ui for ui in self.u]
         c.advance(applied)
         self._reset_step()
+
+    def _limit(self, k: int, i: int, u: float | None, lo: float | None, hi: float | None) -> float | None:
+        """Command u of follower i clamped to the actuator limits; the first step of each
+        episode of a clamped command is an ``accel_limited`` event."""
+        if u is None:
+            self.limited[i - 1] = False
+            return None
+        a = lo if lo is not None and u < lo else hi if hi is not None and u > hi else u
+        if a != u and not self.limited[i - 1]:
+            self.events.append({"t": round(k * self.T, 6), "step": k, "event": "accel_limited", "vehicle": i,
+                                "command": u, "applied": a})
+        self.limited[i - 1] = a != u
+        return a
 
     def recording(self, wall_time_s: float = 0.0, events: list[dict] | None = None) -> Recording:
         """What ran so far (also when a run ends early)."""

@@ -4,9 +4,10 @@
 # ACC whenever the distance loss model drops the longer links); the plant holds vehicle 4's last
 # command for 0.3 s, then brakes it at 2 m/s^2 to standstill, and 5..9 stop behind it (closest:
 # vehicle 5, about 1.5 m). So the hang of ECU 6 at 90 s happens at standstill. Vehicle 2's new
-# ECU ramps its command from the applied acceleration (transfer, 123.0 s to 125.7 s, no jump);
-# the 76 m/s^3 in summary.json failsafe.max_jerk_mps3 for vehicle 2 is a later mode switch with
-# a 16 m spacing error (the plant has no actuator limits). Nobody collides.
+# ECU ramps its command from the applied acceleration (transfer from 123.0 s, no jump); its
+# commands then reach the +3 m/s^2 actuator limit (accel_limited events at 125.0 s and 127.1 s),
+# and the 13 m/s^3 in summary.json failsafe.max_jerk_mps3 for vehicle 2 is a later mode switch
+# with a large spacing error. Nobody collides, and nobody rolls backwards at standstill.
 name: faults-ecu
 seed: 1
 dt: 0.1

@@ -14,6 +14,9 @@ duration: 240.0
 platoon:
   followers: 9
   vehicle_length: 5.0
+  # no actuator limits: the diverging commands are applied as printed (up to the AccelCmd range)
+  accel_min: null
+  accel_max: null
 leader:
   profile: data/ngsim_i80_leader.csv
 controller:

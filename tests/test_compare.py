@@ -31,7 +31,9 @@ FOLLOWERS = 4
 def _write(tmp: Path, name: str, policy: str = "dift", loss=None, duration: float = 30.0, **extra) -> Path:
     data = {
         "name": name, "seed": 1, "dt": 0.1, "duration": duration,
-        "platoon": {"followers": FOLLOWERS},
+        # the paper-literal variants run without actuator limits, as scenarios/ngsim-literal*.yaml do
+        "platoon": {"followers": FOLLOWERS, **({"accel_min": None, "accel_max": None}
+                                              if extra.get("discretisation") == "literal" else {})},
         "leader": {"profile": str(PROFILE), **extra.pop("leader", {})},
         "controller": {"policy": policy, "discretisation": extra.pop("discretisation", "exact")},
         "channel": {"loss": loss or {"model": "perfect"}},

@@ -9,7 +9,10 @@ import pytest
 from plant.core import PlantCore
 from plant.dynamics import integrate
 from plant.leader import LeaderProfile, ProfileError
+from plant.node import PlantStepper
 from plant.sensors import radar
+
+ROOT = Path(__file__).resolve().parents[1]
 
 DATA = Path(__file__).resolve().parents[1] / "scenarios" / "data"
 
@@ -79,3 +82,34 @@ def test_bad_profiles(tmp_path, text, msg):
         LeaderProfile.load(f)
     with pytest.raises(ProfileError, match="cannot read"):
         LeaderProfile.load(tmp_path / "none.csv")
+
+
+# ---- actuator limits and standstill (issue: hostile input, item 3) --------------------------
+
+def test_a_braking_vehicle_stops_at_standstill_instead_of_rolling_back():
+    from plant.dynamics import integrate_forward
+
+    # v = 1 m/s, u = -4 m/s^2, T = 0.5 s: stops after 0.25 s, having covered v^2 / (2|u|) = 0.125 m
+    assert integrate_forward(10.0, 1.0, -4.0, 0.5) == (10.125, 0.0)
+    assert integrate_forward(10.0, 0.0, -2.0, 0.1) == (10.0, 0.0)  # at standstill it stays
+    # while it does not reach standstill it is eqs. 1-2 exactly: 10 + 0.1 * 1 - 0.005 * 4
+    assert integrate_forward(10.0, 1.0, -4.0, 0.1) == (10.0 + 0.1 - 0.02, 1.0 - 0.4)
+
+
+def test_commands_are_clamped_to_the_actuator_limits():
+    from bus.codec import Codec
+    from ecusim import params, testing
+
+    sc = testing.scenario(ROOT / "scenarios" / "ngsim.yaml", duration=1.0, platoon={"followers": 2})
+    p = params.plant_params(sc)
+    assert (p.accel_min, p.accel_max) == (-9.0, 3.0)
+    st = PlantStepper(Codec.load(sc.dbc), p)
+    st.begin()
+    st.take_command(1, 20.0, True, 0)  # far above +3
+    st.take_command(2, -30.0, True, 0)  # far below -9
+    st.status_seen, st.chan_done = 2, True
+    st.finish()
+    assert st.record.A[0, 1:].tolist() == [3.0, -9.0]
+    assert st.record.U[0, 1:].tolist() == [20.0, -30.0]  # what was commanded stays visible
+    assert [(e["vehicle"], e["command"], e["applied"]) for e in st.events if e["event"] == "accel_limited"] == \
+        [(1, 20.0, 3.0), (2, -30.0, -9.0)]

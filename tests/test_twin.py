@@ -40,7 +40,7 @@ def _profile(tmp_path, speeds, dt=0.1):
 def _scenario(tmp_path, profile, **over):
     data = {
         "name": "t", "seed": 3, "dt": 0.1,
-        "platoon": {"followers": over.pop("followers", 4)},
+        "platoon": over.pop("platoon", {"followers": over.pop("followers", 4)}),
         "leader": {"profile": str(profile)},
         "controller": {"policy": over.pop("policy", "dift"),
                        "discretisation": over.pop("discretisation", "exact")},
@@ -142,7 +142,9 @@ def test_literal_discretisation_diverges_where_exact_does_not(tmp_path, codec):
     # All V2V lost -> ACC with w h_d = 1.45: the literal eq. (19) loop is unstable.
     prof = ROOT / "scenarios" / "data" / "ngsim_i80_leader.csv"
     lost = {"model": "bernoulli", "loss_1hop": 1.0}
-    lit = run_twin(_scenario(tmp_path, prof, duration=30.0, discretisation="literal", loss=lost), codec)
+    unlimited = {"followers": 4, "accel_min": None, "accel_max": None}  # as scenarios/ngsim-literal*.yaml
+    lit = run_twin(_scenario(tmp_path, prof, duration=30.0, discretisation="literal", loss=lost, platoon=unlimited),
+                   codec)
     ex = run_twin(_scenario(tmp_path, prof, duration=30.0, discretisation="exact", loss=lost), codec)
     assert np.max(np.abs(ex.spacing_error())) < 2.0
     # The command saturates at the AccelCmd signal range [-32.768, 32.767] m/s^2 and the errors blow up.
