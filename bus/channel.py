@@ -23,9 +23,12 @@ import numpy as np
 
 from bus import loss
 from bus.codec import Codec
-from bus.core import REFUSED_LENGTH, FrameCore
+from bus.core import REFUSED_END, REFUSED_LENGTH, REFUSED_STEP, FrameCore
 from bus.errors import CodecError
 from bus.protocol import END_OF_RUN, counter_of
+from bus.timing import Lockstep, Timing
+
+LOCKSTEP = Lockstep()
 
 
 class ChannelFaults(Protocol):
@@ -48,8 +51,12 @@ class ChannelFaults(Protocol):
 
 class ChannelCore(FrameCore):
     def __init__(self, codec: Codec, channel: loss.Channel, followers: int,
-                 plan: ChannelFaults | None = None) -> None:
+                 plan: ChannelFaults | None = None, timing: Timing = LOCKSTEP, steps: int | None = None) -> None:
+        """``timing`` says which SIM_Sync is the next; ``steps``: the run's length (an end-of-run
+        SIM_Sync counts only after step steps-1; None: whenever it comes)."""
         super().__init__()
+        self.timing, self.steps = timing, steps
+        self.last_sync: int | None = None  # the last SIM_Sync taken (None: the next one is taken)
         self.codec = codec
         self.channel = channel
         self.plan = plan
@@ -81,6 +88,7 @@ class ChannelCore(FrameCore):
         self.bsm = {}
         self.leader_next = None
         self.k = None
+        self.last_sync = None  # steps went by while it was off: the next SIM_Sync is taken
 
     def handle(self, frame: can.Message) -> list[can.Message]:
         fid = frame.arbitration_id
@@ -112,13 +120,20 @@ class ChannelCore(FrameCore):
         except CodecError:
             self.refuse(REFUSED_LENGTH)
             return []
+        if k == END_OF_RUN:
+            if self.steps is not None and self.last_sync != self.steps - 1:
+                self.refuse(REFUSED_END)  # an end before the last step is not the plant's
+                return []
+        elif self.last_sync is not None and not self.timing.next_step(k, self.last_sync):
+            self.refuse(REFUSED_STEP)  # a repeat, an old step or a jump ahead: not the step clock's
+            return []
         # a new step while the last is open: some BSM never came (a late or dead ECU);
         # decide with what arrived, links from silent senders are not delivered
         out = self._decide() if self.k is not None else []
         if k == END_OF_RUN:
             self.ended = True
             return out
-        self.k = k
+        self.k = self.last_sync = k
         self.bsm = {0: self.leader_next} if self.leader_next is not None else {}
         self.leader_next = None
         plan = self.plan

@@ -8,6 +8,8 @@ import can
 #: why a frame was refused (summary.json ``refused_frames``)
 REFUSED_LENGTH = "length"  # its data length is not the DBC's for its ID
 REFUSED_VALUE = "value"  # a signal holds a value its code table does not have
+REFUSED_STEP = "step"  # a SIM_Sync that is not the step clock's next tick
+REFUSED_END = "end"  # an end-of-run SIM_Sync before the run's last step
 
 
 class FrameCore:

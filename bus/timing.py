@@ -28,6 +28,10 @@ class Lockstep:
     #: the channel decides a step when every expected BSM is in
     channel_deadline_s: float | None = None
 
+    def next_step(self, k: int, last: int) -> bool:
+        """SIM_Sync(k) after SIM_Sync(last) is the step clock's next tick: exactly last + 1."""
+        return k == last + 1
+
     def v2v_fresh(self, counter: int | None, k: int, age_s: float, used: int | None) -> bool:
         """A V2V frame received for step k is fresh: it carries step k-1's counter."""
         return counter == counter_of(k - 1)
@@ -57,6 +61,10 @@ class Realtime:
     def channel_deadline_s(self) -> float:
         """A step still open this long after its SIM_Sync is decided with the BSMs that came."""
         return 0.5 * self.period_s
+
+    def next_step(self, k: int, last: int) -> bool:
+        """A later step (a node that fell behind may have missed some), not an earlier or the same."""
+        return k > last
 
     def v2v_fresh(self, counter: int | None, k: int, age_s: float, used: int | None) -> bool:
         return (age_s <= self.max_age_s and counter is not None and counter != used

@@ -19,7 +19,7 @@ from typing import Protocol
 import can
 
 from bus.codec import Codec
-from bus.core import REFUSED_LENGTH, FrameCore
+from bus.core import REFUSED_END, REFUSED_LENGTH, REFUSED_STEP, FrameCore
 from bus.errors import CodecError
 from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, STEP_LOW_MASK, TRANSFER
 from bus.timing import Lockstep, Timing
@@ -54,9 +54,11 @@ class EcuCore(FrameCore):
     """Follower ``vehicle``'s ECU: decodes its frames by DBC name, runs the controller."""
 
     def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, timing: Timing = LOCKSTEP,
-                 failsafe: FailSafeParams = DEFAULT_FAILSAFE, plan: EcuFaults | None = None) -> None:
-        """``timing`` says which V2V frames are fresh; ``plan``: the run's fault plan (frame faults
-        on this ECU's frames)."""
+                 failsafe: FailSafeParams = DEFAULT_FAILSAFE, plan: EcuFaults | None = None,
+                 steps: int | None = None) -> None:
+        """``timing`` says which V2V frames are fresh and which SIM_Sync is the next; ``plan``: the
+        run's fault plan (frame faults on this ECU's frames); ``steps``: the run's length (an
+        end-of-run SIM_Sync counts only after step steps-1; None: whenever it comes)."""
         super().__init__()
         self.codec = codec
         self.vehicle = i = vehicle
@@ -79,7 +81,8 @@ class EcuCore(FrameCore):
         self.used_counter: dict[int, int | None] = {}
         self.sync_stamp = 0.0
         self.rejected = 0  # frames rejected (E2E or freshness) since the last step
-        self.last_step: int | None = None
+        self.last_step: int | None = None  # the last SIM_Sync taken (None: the next one is taken)
+        self.steps = steps
         self.answer_from = 0  # steps before this are computed but not answered (after a hang)
         self.ended = False
 
@@ -87,6 +90,7 @@ class EcuCore(FrameCore):
         """The connection was cut: what was received and not yet used is gone with it."""
         self.rx.clear()
         self.radar = self.ego = None
+        self.last_step = None  # steps went by while it was off: the next SIM_Sync is taken
 
     def resume(self, step: int) -> None:
         """Continued after a hang: the steps before ``step`` are computed from the queued frames
@@ -116,9 +120,16 @@ class EcuCore(FrameCore):
         if fid == self.id_sync:
             self.sync_stamp = frame.timestamp
             if k == END_OF_RUN:
-                self.ended = True
+                if self.steps is None or self.last_step == self.steps - 1:
+                    self.ended = True
+                else:  # an end before the last step is not the plant's
+                    self.refuse(REFUSED_END)
                 return []
-            return self.step(int(k))
+            k = int(k)
+            if self.last_step is not None and not self.timing.next_step(k, self.last_step):
+                self.refuse(REFUSED_STEP)  # a repeat, an old step or a jump ahead: not the step clock's
+                return []
+            return self.step(k)
         return []
 
     def deliver(self, hop: int, accel: float, counter: int | None, e2e_ok: bool, stamp: float = 0.0) -> None:
@@ -144,8 +155,6 @@ class EcuCore(FrameCore):
         return None
 
     def step(self, k: int) -> list[can.Message]:
-        if k == self.last_step:
-            return []  # a repeated SIM_Sync: already answered
         a1, a2 = self._v2v(1, k), self._v2v(2, k)
         r, ego = self.radar, self.ego
         self.radar = self.ego = None  # each step needs its own sensor frames

@@ -51,7 +51,7 @@ class FrameEngine:
         self.timing = Lockstep()
         self.ctrl, self.failsafe = params.controller_params(sc), params.ecu_failsafe(sc)
         self.stepper = PlantStepper(codec, params.plant_params(sc), self.plan, self.timing)
-        self.channel = ChannelCore(codec, params.channel(sc), n, self.plan)
+        self.channel = ChannelCore(codec, params.channel(sc), n, self.plan, self.timing, steps=self.stepper.steps)
         self.ecus: dict[int, EcuCore] = {i: self.new_ecu(i) for i in range(1, n + 1)}
         #: every node but the plant, as the bus addresses them: 0 = the channel, i = ECU i
         self.nodes: list[Node] = [self.channel, *self.ecus.values()]
@@ -61,7 +61,7 @@ class FrameEngine:
         self.frames = 0  # frames that went over the (in-process) bus
 
     def new_ecu(self, i: int) -> EcuCore:
-        return EcuCore(self.codec, self.ctrl, i, self.timing, self.failsafe, self.plan)
+        return EcuCore(self.codec, self.ctrl, i, self.timing, self.failsafe, self.plan, steps=self.stepper.steps)
 
     def _route(self) -> None:
         """Which nodes read each ID (the filters each node sets on its bus)."""

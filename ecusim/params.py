@@ -163,6 +163,11 @@ def start(sc: Scenario) -> Start:
     return Start(profile=profile, steps=steps, x0=x0, v0=v0)
 
 
+def steps(sc: Scenario) -> int:
+    """The run's number of steps (the scenario's duration, else the leader profile's)."""
+    return start(sc).steps
+
+
 def plant_params(sc: Scenario, st: Start | None = None) -> PlantParams:
     st = st if st is not None else start(sc)
     return PlantParams(x0=tuple(st.x0), v0=tuple(st.v0), leader_u=tuple(st.profile.commands().tolist()), T=sc.dt,

@@ -62,14 +62,15 @@ def plan_for(sc: Scenario, injected: Injected = ()) -> FaultPlan:
 def run_ecu(sc: Scenario, vehicle: int, spec: BusSpec, codec: Codec, report: Report = print_report,
             control: Control | None = None, injected: Injected = ()) -> int:
     timing, plan = params.timing(sc), plan_for(sc, injected)
-    core = EcuCore(codec, params.controller_params(sc), vehicle, timing, params.ecu_failsafe(sc), plan)
+    core = EcuCore(codec, params.controller_params(sc), vehicle, timing, params.ecu_failsafe(sc), plan,
+                   steps=params.steps(sc))
     return serve(spec, core, timing, report, f"ecu{vehicle}", control, plan)
 
 
 def run_channel(sc: Scenario, spec: BusSpec, codec: Codec, report: Report = print_report,
                 control: Control | None = None, injected: Injected = ()) -> int:
     timing, plan = params.timing(sc), plan_for(sc, injected)
-    core = ChannelCore(codec, params.channel(sc), sc.platoon.followers, plan)
+    core = ChannelCore(codec, params.channel(sc), sc.platoon.followers, plan, timing, steps=params.steps(sc))
     return serve(spec, core, timing, report, "channel", control, plan, deadline_s=timing.channel_deadline_s)
 
 
@@ -127,9 +128,11 @@ def run_hub(host: str, port: int, report: Report = print_report) -> int:
 
 
 def run_recorder(sc: Scenario, spec: BusSpec, codec: Codec, path: Path, report: Report = print_report,
-                 progress_every_s: float = 0.25) -> int:
-    """Write every frame to ``path`` (candump -L) until the end-of-run SIM_Sync; report the frames
-    and their bits on the wire (worst-case stuffing, bus.stats) for the live bus load."""
+                 progress_every_s: float = 0.25, control: Control | None = None) -> int:
+    """Write every frame to ``path`` (candump -L) until the end-of-run SIM_Sync after the run's
+    last step (or the supervisor's ``end``: then what is waiting is written first); report the
+    frames and their bits on the wire (worst-case stuffing, bus.stats) for the live bus load."""
+    last = params.steps(sc) - 1
     end = codec.encode("SIM_Sync", {"Step": END_OF_RUN})
     end_id, end_data = end.arbitration_id, bytes(end.data)
     bits_of = {(dlc, ext): frame_bits(dlc, ext) for dlc in range(9) for ext in (False, True)}
@@ -139,15 +142,21 @@ def run_recorder(sc: Scenario, spec: BusSpec, codec: Codec, path: Path, report: 
     try:
         report("ready", node="recorder")
         recv, write, now = bus.recv, rec.write, time.monotonic
+        ending = False  # the supervisor said end: write what is waiting, then stop
         while True:
-            frame = recv(1.0)
+            frame = recv(0.0 if ending else 0.25)
             if frame is None:
+                if ending:
+                    break
+                ending = control is not None and any(m.get("op") == "end" for m in control.poll())
                 continue
             write(frame)
             bits += bits_of[(min(frame.dlc, 8), frame.is_extended_id)]
             if frame.arbitration_id == end_id:
                 if bytes(frame.data) == end_data:
-                    break
+                    if step == last:
+                        break
+                    continue  # an end before the last step is not the plant's
                 try:
                     step = int(codec.decode(frame).signals["Step"])
                 except CodecError:  # a malformed SIM_Sync from someone else: recorded, not read
@@ -235,6 +244,7 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
         result = RunResult.of(sc, stepper.recording(wall))
         extra: dict[str, Any] = {"engine": timing.name, "complete": status == EXIT_OK, "error": error,
                                  "rejected_commands": stepper.rejected_cmds, "stale_commands": stepper.stale_cmds,
+                                 "command_conflicts": stepper.conflicts,
                                  "refused_frames": {"plant": stepper.refused} if stepper.refused else {}}
         timing_summary = clock.summary(stepper)
         if timing_summary is not None:

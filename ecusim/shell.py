@@ -123,6 +123,9 @@ class Shell:
         if self.control is None:
             return True
         for msg in self.control.poll():
+            if msg.get("op") == "end":  # the supervisor ends the run (e.g. a test ended it early)
+                self.report("exit", node=self.name, reason="ended by the supervisor", refused=self.core.refused)
+                return False
             if self._apply(msg) or msg.get("op") != "bus_off":
                 continue
             self.bus.shutdown()

@@ -341,11 +341,14 @@ class Supervisor:
                 self._pump(0.02 if self.clock is not None else 0.1)
             if plant.exitcode != 0:
                 raise RunFailed(self._exit_text(plant))
+            # the nodes end on the plant's end-of-run SIM_Sync after the last step; when the run
+            # ended before it (a test ended it early), or a node is off the bus, they are told
+            early = self.plant.last.get("error") is not None
             for n in self.nodes.values():  # a fault that outlasts the run: let the node see the end
                 if n.exitcode is None and n.stopped:
                     n.stopped = False
                     self._signal(n, signal.SIGCONT)
-                elif n.exitcode is None and n.bus_off:
+                if n.exitcode is None and (n.bus_off or early):
                     n.tell({"op": "end"})
             # every other node ends by itself on the end-of-run SIM_Sync
             others = [n for n in self.nodes.values() if n.name not in ("hub", "babbler") and n.exitcode is None]

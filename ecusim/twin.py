@@ -61,7 +61,9 @@ class Twin(FrameEngine):
     def _to_cores(self, k: int) -> None:
         """Hand the V2V frames of fast step k-1 to the ECU cores, as the channel would have sent them."""
         counter = counter_of(k - 1)
+        self.channel.last_sync = k - 1  # the fast path ran the step clock up to k-1
         for i, core in self.ecus.items():
+            core.last_step = k - 1
             for hop in (1, 2):
                 acc = self.rx[i][hop]
                 if acc is not None:

@@ -115,6 +115,7 @@ class PlantStepper:
         self.stale_cmds = 0  # valid commands of an earlier step (e.g. an ECU catching up after a hang)
         self.crc_rejects = [0] * n  # per follower, this step
         self.late_cmds = 0  # real time: commands that arrived after their step closed
+        self.conflicts = 0  # valid commands of a step that already had one (not applied)
         self.misses = 0  # real time: (step, vehicle) commands missing at the deadline
         self.record = StepRecord(self.steps, n, self.links, T)
         self.refused: dict[str, int] = {}  # frames that could not be used, by reason (bus.core)
@@ -217,7 +218,14 @@ class PlantStepper:
         """ECU_AccelCmd_i: applied if its E2E check passes and it is step k's (counter k mod 16)."""
         k = self.core.k
         if e2e_ok and counter == counter_of(k):
-            self.u[i - 1] = value
+            if self.u[i - 1] is None:
+                self.u[i - 1] = value
+            else:  # one command per vehicle and step: the first is applied, the others reported
+                self.conflicts += 1
+                self.events.append({"t": round(k * self.T, 6), "step": k, "event": "command_conflict",
+                                    "vehicle": i, "applied": self.u[i - 1], "ignored": value})
+                log.warning("step %d: a second ECU_AccelCmd_%d (%g, ignored; %g applied)", k, i, value,
+                            self.u[i - 1])
         elif e2e_ok:
             if counter is not None and self.timing.late_command(counter, k):
                 self.late_cmds += 1  # answered the previous step after its deadline
@@ -326,4 +334,5 @@ class PlantStepper:
     def recording(self, wall_time_s: float = 0.0, events: list[dict] | None = None) -> Recording:
         """What ran so far (also when a run ends early)."""
         return self.record.recording(self.core.k, wall_time_s, events,
-                                     {"crc_rejected_commands": self.rejected_cmds, "stale_commands": self.stale_cmds})
+                                     {"crc_rejected_commands": self.rejected_cmds, "stale_commands": self.stale_cmds,
+                                      "command_conflicts": self.conflicts})

@@ -120,3 +120,74 @@ def test_malformed_frames_from_outside_do_not_end_a_lockstep_run(ecu_sim):
     assert refused["ecu2"] == refused["ecu3"] == {"length": 1}  # the SIM_Sync
     assert refused["channel"] == {"length": 1}
     assert refused["plant"] == {"length": 1}  # the command
+
+
+# ---- the step protocol: foreign SIM_Sync and command frames ---------------------------------
+
+def _sync(k: int) -> can.Message:
+    return CODEC.encode("SIM_Sync", {"Step": k})
+
+
+def test_an_ecu_takes_only_the_next_step_and_the_end_after_the_last():
+    ecu = EcuCore(CODEC, params.controller_params(SC), 1, steps=20)
+    assert len(ecu.handle(_sync(0))) == 3  # the first SIM_Sync it sees is taken: BSM, command, status
+    assert ecu.handle(_sync(0)) == [] and ecu.handle(_sync(5)) == []  # a repeat, a jump ahead
+    assert ecu.handle(_sync(0xFFFFFFFF)) == [] and not ecu.ended  # an end before step 19
+    assert ecu.refused == {"step": 2, "end": 1}
+    assert len(ecu.handle(_sync(1))) == 3  # the real next step still works
+    for k in range(2, 20):
+        ecu.handle(_sync(k))
+    ecu.handle(_sync(0xFFFFFFFF))
+    assert ecu.ended and ecu.refused == {"step": 2, "end": 1}
+
+
+def test_after_a_cut_connection_an_ecu_takes_the_step_the_bus_is_at():
+    ecu = EcuCore(CODEC, params.controller_params(SC), 1)
+    ecu.handle(_sync(0))
+    ecu.bus_off()
+    assert len(ecu.handle(_sync(7))) == 3 and ecu.refused == {}
+
+
+def test_the_channel_takes_only_the_next_step_and_the_end_after_the_last():
+    chan = ChannelCore(CODEC, params.channel(SC), SC.platoon.followers, steps=3)
+    chan.handle(_sync(0))
+    assert chan.handle(_sync(2)) == [] and chan.handle(_sync(0xFFFFFFFF)) == []
+    assert chan.refused == {"step": 1, "end": 1} and chan.k == 0 and not chan.ended
+    out = chan.handle(_sync(1))  # decides step 0 with what came (nothing), opens step 1
+    assert [CODEC.decode(f).name for f in out] == ["CHAN_Done"] and chan.k == 1
+
+
+def test_a_second_command_for_a_step_is_a_conflict_not_applied():
+    _, _, plant = _cores()
+    plant.begin()
+    cmd = CODEC.encode("ECU_AccelCmd_2", {"AccelCmd": -5.0}, counter=0)
+    real = CODEC.encode("ECU_AccelCmd_2", {"AccelCmd": 0.25}, counter=0)
+    plant.handle(cmd)
+    plant.handle(real)
+    assert plant.u[1] == -5.0 and plant.conflicts == 1
+    assert [(e["event"], e["applied"], e["ignored"]) for e in plant.events] == [("command_conflict", -5.0, 0.25)]
+
+
+def test_foreign_step_frames_do_not_end_or_desynchronise_a_lockstep_run(ecu_sim):
+    """While the run is paused at step 10, an outside client sends an end-of-run SIM_Sync, a
+    SIM_Sync 5 steps ahead and a valid ECU_AccelCmd_3 for step 10 (right CRC and counter): the run
+    completes; the two SIM_Syncs are refused by every node; the forged command, first in, is
+    applied and the real one is reported as a conflict (visible, as authentication is not here)."""
+    run = ecu_sim(NGSIM, duration=3.0, platoon={"followers": 3})
+    run.step_to(step=10)
+    codec = Codec.load(run.sc.dbc)
+    bus = open_bus(run.bus)
+    try:
+        for f in (codec.encode("SIM_Sync", {"Step": 0xFFFFFFFF}), codec.encode("SIM_Sync", {"Step": 15}),
+                  codec.encode("ECU_AccelCmd_3", {"AccelCmd": -1.5}, counter=10)):
+            bus.send(f)
+    finally:
+        bus.shutdown()
+    out = run.finish()
+    s = json.loads((out.folder / "summary.json").read_text())
+    assert s["complete"] is True and len(out.trajectory(1)["t"]) == 30
+    for node in ("ecu1", "ecu2", "ecu3", "channel"):
+        assert s["refused_frames"][node] == {"step": 1, "end": 1}, node
+    conflicts = out.events("command_conflict")
+    assert [(e["step"], e["vehicle"], e["applied"]) for e in conflicts] == [(10, 3, -1.5)]
+    assert s["command_conflicts"] == 1
