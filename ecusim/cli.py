@@ -49,7 +49,17 @@ def _headline(s: dict) -> str:
     return (f"{s['steps']} steps ({s['sim_time_s']:.1f} s simulated) in {s['wall_time_s']:.2f} s wall, "
             f"{s['real_time_factor']:.0f}x real time; last follower: spacing error max "
             f"{last['spacing_error_max_abs_m']:.2f} m, std {last['spacing_error_std_m']:.3f} m; "
-            f"min gap {worst_gap:.2f} m; collisions {s['collisions']}" + _fault_line(s))
+            f"min gap {worst_gap:.2f} m; collisions {s['collisions']}" + _timing_line(s) + _fault_line(s))
+
+
+def _timing_line(s: dict) -> str:
+    t = s.get("timing")
+    if not t:
+        return ""
+    j = t.get("jitter_ms") or {}
+    jitter = f"jitter p50 {j['p50']:.2f} ms, p99 {j['p99']:.2f} ms, max {j['max']:.2f} ms" if j else "no ticks"
+    return (f"\nreal time x{t.get('speedup', 1):g}: {jitter}; deadline misses {t.get('deadline_misses', 0)}, "
+            f"late commands {t.get('late_commands', 0)}")
 
 
 def _fault_line(s: dict) -> str:

@@ -36,6 +36,7 @@ from ecusim.result import RunResult
 from ecusim.scenario import FaultConfig, Scenario
 from ecusim.shell import (
     EXIT_BUS_LOST,
+    EXIT_ERROR,
     EXIT_OK,
     EXIT_STEP_TIMEOUT,
     EXIT_STOPPED,
@@ -236,13 +237,18 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
         status, error = EXIT_BUS_LOST, f"bus lost: {exc}"
     except Stop:
         status, error = EXIT_STOPPED, f"stopped at step {stepper.k} (SIGTERM)"
+    except BaseException as exc:  # a bug: the run folder says so, then the traceback goes on
+        status, error = EXIT_ERROR, f"{type(exc).__name__}: {exc}"
+        raise
     finally:
         # what ran is written, also when the supervisor's SIGTERM arrives meanwhile
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
         wall = time.perf_counter() - t0
         bus.shutdown()
         result = RunResult.of(sc, stepper.recording(wall))
-        extra: dict[str, Any] = {"engine": timing.name, "complete": status == EXIT_OK, "error": error,
+        # complete: every step ran and the plant ended well (a run a test ended early is not)
+        extra: dict[str, Any] = {"engine": timing.name, "complete": status == EXIT_OK and stepper.done,
+                                 "error": error,
                                  "rejected_commands": stepper.rejected_cmds, "stale_commands": stepper.stale_cmds,
                                  "command_conflicts": stepper.conflicts,
                                  "refused_frames": {"plant": stepper.refused} if stepper.refused else {}}

@@ -335,12 +335,13 @@ class Supervisor:
                 crashed = [n for n in self.nodes.values()
                            if n is not plant and n.exitcode not in (None, 0) and not n.expected_exit]
                 if crashed:
-                    raise RunFailed(self._exit_text(crashed[0]))
+                    raise RunFailed(self._hub_trouble() or self._exit_text(crashed[0]))
                 if time.monotonic() > self._deadline:
                     raise RunFailed(f"timeout: the run did not end within {self.timeout_s:g} s")
                 self._pump(0.02 if self.clock is not None else 0.1)
             if plant.exitcode != 0:
-                raise RunFailed(self._exit_text(plant))
+                raise RunFailed(self._hub_trouble() or self._exit_text(plant))
+            self._check_deadlines()
             # the nodes end on the plant's end-of-run SIM_Sync after the last step; when the run
             # ended before it (a test ended it early), or a node is off the bus, they are told
             early = self.plant.last.get("error") is not None
@@ -358,11 +359,41 @@ class Supervisor:
             late = [n.name for n in others if n.exitcode is None]
             bad = [n for n in self.nodes.values() if n.exitcode not in (None, 0) and not n.expected_exit]
             if bad:
-                raise RunFailed(self._exit_text(bad[0]))
+                raise RunFailed(self._hub_trouble() or self._exit_text(bad[0]))
             self.status, self.reason = 0, "complete" + (f" (stopped {', '.join(late)})" if late else "")
         except BaseException as exc:
             self._fail(exc)
         return None
+
+    def _hub_trouble(self) -> str | None:
+        """The hub, when it is what failed: the nodes it took with it only report a lost bus or a
+        step timeout, so it is named first."""
+        hub = self.nodes.get("hub")
+        if hub is None or hub.proc.pid is None:
+            return None
+        if hub.exitcode is not None:
+            return "the bus: " + self._exit_text(hub)
+        try:
+            state = next((line.split()[1] for line in Path(f"/proc/{hub.proc.pid}/status").read_text().splitlines()
+                          if line.startswith("State:")), "")
+        except OSError:
+            return None
+        if state in ("T", "t"):
+            return f"the bus: hub (pid {hub.proc.pid}) is stopped (SIGSTOP): no frame moves"
+        return None
+
+    #: a real-time run in which more than this share of the commands missed their deadline fails
+    MAX_MISSED_SHARE = 0.10
+
+    def _check_deadlines(self) -> None:
+        """Real time: most commands missing their deadline is not a success (README, Real time)."""
+        s = self.plant.last.get("summary") or {}
+        timing = s.get("timing") or {}
+        expected = int(s.get("steps", 0)) * self.sc.platoon.followers
+        missed = int(timing.get("deadline_misses", 0))
+        if expected and missed > self.MAX_MISSED_SHARE * expected:
+            raise RunFailed(f"real time: {missed} of {expected} commands ({100 * missed / expected:.0f} %) missed "
+                            f"their deadline (more than {100 * self.MAX_MISSED_SHARE:.0f} %)")
 
     def end_early(self) -> None:
         """At a pause: end the run here (the plant writes what ran)."""
@@ -505,6 +536,7 @@ class Supervisor:
         path = self.folder / "summary.json"
         summary: dict[str, Any] = (json.loads(path.read_text()) if path.is_file()
                                    else {"scenario": self.sc.name, "complete": False})
+        summary["complete"] = bool(summary.get("complete")) and status == 0  # every step, every node well
         summary["run"] = {"status": status, "reason": reason, "wall_s": self._wall(),
                           "processes": {n.name: {"pid": n.proc.pid, "exitcode": n.exitcode, "cpu_s": n.cpu_s}
                                         for n in self.nodes.values()}}
