@@ -371,6 +371,11 @@ class Supervisor:
         hub = self.nodes.get("hub")
         if hub is None or hub.proc.pid is None:
             return None
+        deadline = time.monotonic() + 0.5  # a node may report the lost bus before the hub is reaped
+        while hub.exitcode is None and time.monotonic() < deadline:
+            hub.exitcode = hub.proc.exitcode
+            if hub.exitcode is None:
+                time.sleep(0.02)
         if hub.exitcode is not None:
             return "the bus: " + self._exit_text(hub)
         try:

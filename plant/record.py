@@ -22,7 +22,7 @@ class Recording:
     x: np.ndarray  # (K, N+1) state at step k
     v: np.ndarray
     a: np.ndarray  # acceleration applied over step k (the command as received, or the fallback's)
-    u: np.ndarray  # the command received for step k and applied, NaN where there was none (the fallback's a)
+    u: np.ndarray  # the command received for step k (before the actuator limits), NaN where there was none
     mode: np.ndarray  # int, Mode value, FAULT, NO_STATUS; LEADER_MODE for the leader
     alpha: np.ndarray
     beta: np.ndarray
