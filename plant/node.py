@@ -120,6 +120,10 @@ class PlantStepper:
         self.record = StepRecord(self.steps, n, self.links, T)
         self.refused: dict[str, int] = {}  # frames that could not be used, by reason (bus.core)
         self.limited = [False] * n  # per follower: the last command was clamped to the actuator limits
+        self._clamping = False  # some follower's was
+        inf = float("inf")
+        self._lo = -inf if params.accel_min is None else params.accel_min
+        self._hi = inf if params.accel_max is None else params.accel_max
         self.events = self.record.events
         self.monitor_frames: list[can.Message] = []
         self._reset_step()
@@ -297,9 +301,11 @@ class PlantStepper:
                 elif k > 0:
                     M[k, i], AL[k, i], BE[k, i] = M[k - 1, i], AL[k - 1, i], BE[k - 1, i]
         u = self.u
-        lo, hi = self.params.accel_min, self.params.accel_max
-        if lo is not None or hi is not None:  # the actuators apply what they can
+        lo, hi = self._lo, self._hi
+        # the actuators apply what they can
+        if self._clamping or any(ui is not None and not lo <= ui <= hi for ui in u):
             u = [self._limit(k, i, ui, lo, hi) for i, ui in enumerate(u, start=1)]
+            self._clamping = any(self.limited)
         applied, ev = self.monitor.apply(k, u, c.v[1:])
         if ev:
             self.events.extend(ev)
@@ -318,13 +324,13 @@ class PlantStepper:
         c.advance(applied)
         self._reset_step()
 
-    def _limit(self, k: int, i: int, u: float | None, lo: float | None, hi: float | None) -> float | None:
+    def _limit(self, k: int, i: int, u: float | None, lo: float, hi: float) -> float | None:
         """Command u of follower i clamped to the actuator limits; the first step of each
         episode of a clamped command is an ``accel_limited`` event."""
         if u is None:
             self.limited[i - 1] = False
             return None
-        a = lo if lo is not None and u < lo else hi if hi is not None and u > hi else u
+        a = lo if u < lo else hi if u > hi else u
         if a != u and not self.limited[i - 1]:
             self.events.append({"t": round(k * self.T, 6), "step": k, "event": "accel_limited", "vehicle": i,
                                 "command": u, "applied": a})
