@@ -16,15 +16,61 @@ Frames read from all clients in one event-loop iteration are written with one
 ``transport.write`` per receiving client (the flush runs via ``call_soon``); accepted sockets get
 TCP_NODELAY.
 
-Robustness rules (DESIGN section 2):
+Who may connect (a closed hub):
 
-- a new client is sent no frame until its ``< ok >``s have gone out alone: frames for it are
-  held until it sends its next command or ``settle`` seconds after the rawmode ``< ok >``;
-- a malformed, unknown or oversized (> 200 bytes without ``>``) line is dropped and counted,
-  nothing is written back; after ``max_errors`` malformed lines in a row the client is
-  disconnected (a peer that speaks only garbage);
-- each client has a bounded output queue (``queue_limit`` bytes in the transport's write
-  buffer); frames that do not fit are dropped for that client only, and counted.
+- a loopback client is accepted only if its socket belongs to the user running the hub: the
+  kernel's row for the *client's* socket (local address:port = the hub's peer, remote = the
+  hub's address:port; :mod:`bus.peercred`, netlink sock_diag or ``/proc/net/tcp``/``tcp6``)
+  gives its uid. Anyone else is closed before ``< hi >``: one (rate-limited) log line and the
+  ``refused`` counter; nothing it sends is read;
+- a non-loopback client only if its address is in the ``allow_remote`` list of addresses or
+  networks (``--allow-remote 10.0.0.0/8,192.168.1.5``). socketcand has no authentication: the
+  allow-list is all there is.
+
+Robustness rules (DESIGN section 2; issue 11):
+
+- **the stock client's open race.** python-can's ``SocketCanDaemonBus`` reads each handshake
+  answer with one ``recv(256)`` and requires it to be exactly ``< ok >``: a frame that arrives in
+  the same read as the rawmode ``< ok >`` fails its open. So a new client is sent no frame
+  until its rawmode ``< ok >`` has been *consumed*: frames for it are held until (a) it sends
+  anything else (it read the ``< ok >`` before it could; the project's own client sends
+  ``< echo >``), or (b) for a loopback client, the kernel shows the ``< ok >`` read: the hub's
+  send queue for it is empty (SIOCOUTQ: the bytes reached the client's socket) and then the
+  client's receive queue is empty (sock_diag's rqueue: it read them). The hub polls (b) every
+  :data:`READY_POLL_S` (0.5 ms) from the ``< ok >`` on, so a stock client that only listens
+  gets its first frame about a millisecond after its open returns; or (c) ``settle`` seconds
+  after the ``< ok >`` (a remote client that only listens: the old 250 ms hold);
+- **malformed lines** (unknown, not allowed in the client's state, or oversized: more than
+  :data:`~bus.hub_protocol.MAX_LINE` bytes without ``>``, 64 KiB for ``< rawfilter >``) are
+  dropped and counted, nothing is written back. A leaky bucket disconnects a client: each bad
+  line adds 1, one leaks away per second; at ``max_errors`` (100) it is kicked, so 100 bad lines
+  in a burst, or a steady 99 bad per good one, end the connection, a stray bad line never does;
+- **timeouts.** A client must send ``< open >`` within ``handshake_timeout`` (5 s) of
+  connecting, and a client that opened but is not in rawmode must send a valid line at least
+  every ``idle_timeout`` (10 s; a send-only client keeps sending). A rawmode client is never
+  timed out (a listener may be silent for ever);
+- **fd pressure.** At most ``max_pending`` (128) clients may be connected without having
+  opened a channel; one more closes the oldest of them. ``start`` raises RLIMIT_NOFILE to its
+  hard limit; an accept that fails with EMFILE closes the oldest pending client too (asyncio
+  itself retries the accept a second later, no busy loop);
+- **bounded memory.** Each client has a bounded output queue (``queue_limit`` bytes in the
+  transport's write buffer, held frames included; ``< echo >`` answers count against it and are
+  dropped when it is full); frames that do not fit are dropped for that client only, and
+  counted. The per-ID table of a channel keeps :data:`MAX_IDS` IDs, the rest is added up under
+  ``other``; at most :data:`MAX_CHANNELS` channels exist (empty ones are forgotten first);
+- **fairness.** Every sender has a token bucket of ``fair_rate`` (50,000) frames/s, burst the
+  same: a sender above it is *heavy*. A receiver with more than ``fair_queue`` (32 KiB) waiting
+  in its write buffer *lags* (asyncio's ``pause_writing``; ``resume_writing`` below a quarter
+  of it). While a receiver of its channel lags, a heavy sender is not read (``pause_reading``:
+  TCP pushes back on it, it loses nothing) until every receiver has caught up; a receiver that
+  has lagged for more than ``lag_grace`` (2 s) no longer holds anyone back (it may have stopped
+  reading: its frames are then dropped at ``queue_limit``, as before). Each pause is counted
+  (``throttled``, per sender, channel and hub). Accepted sockets get SO_SNDBUF 32 KiB, so
+  little of a flood waits in the kernel either: a well-behaved pair's frames wait behind at
+  most ~200 KiB of it, never ``queue_limit``, and none is dropped. Senders below the rate
+  (every node of a run) are never paused;
+- log lines of one kind are rate-limited (:class:`_LogLimiter`: 3 a second, then a count of
+  the suppressed ones).
 
 ``python -m bus.hub_cli`` and ``ecu-sim bus`` run it standalone (:mod:`bus.hub_cli`);
 :class:`bus.hub_process.HubProcess` runs it as a subprocess for tests, benchmarks and tools.
@@ -35,13 +81,18 @@ from __future__ import annotations
 import asyncio
 import collections
 import dataclasses
+import fcntl
 import ipaddress
 import json
 import logging
 import os
 import re
+import resource
 import socket
+import struct
+import termios
 import time
+from collections.abc import Iterable
 from typing import Any, TypeAlias, cast
 
 from bus.errors import HubError
@@ -60,12 +111,16 @@ from bus.hub_protocol import (
     RawFilter,
     RawMode,
     Send,
+    line_limit,
     parse_command,
     parse_send,
 )
+from bus.peercred import peer_socket
 
-__all__ = ["DEFAULT_CHANNEL", "DEFAULT_HOST", "DEFAULT_PORT", "MAX_ERRORS", "QUEUE_LIMIT", "READY_RE", "SETTLE_S",
-           "ChannelStats", "ClientStats", "Hub", "HubError", "HubStats", "IdStats", "check_host", "connect_line"]
+__all__ = ["DEFAULT_CHANNEL", "DEFAULT_HOST", "DEFAULT_PORT", "FAIR_QUEUE", "FAIR_RATE", "HANDSHAKE_TIMEOUT",
+           "IDLE_TIMEOUT", "MAX_CHANNELS", "MAX_ERRORS", "MAX_IDS", "MAX_PENDING", "QUEUE_LIMIT", "READY_RE",
+           "SETTLE_S", "ChannelStats", "ClientStats", "Hub", "HubError", "HubStats", "IdStats", "check_host",
+           "connect_line", "parse_allow_list", "reachable_address"]
 
 log = logging.getLogger(__name__)
 
@@ -73,15 +128,53 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 29536
 DEFAULT_CHANNEL = "vcan0"
 QUEUE_LIMIT = 1 << 20  # bytes waiting in one client's write buffer before frames are dropped
-SETTLE_S = 0.25  # hold frames for a new client this long after its rawmode < ok > (or until it sends)
-MAX_ERRORS = 100  # malformed lines in a row before a client is disconnected
+SETTLE_S = 0.25  # hold frames for a new client at most this long after its rawmode < ok >
+READY_POLL_S = 0.0005  # how often the hub looks whether a new local client has read its < ok >
+MAX_ERRORS = 100  # the malformed-line bucket's size (one bad line leaks away per second)
+ERROR_LEAK_S = 1.0
+HANDSHAKE_TIMEOUT = 5.0  # s from connecting to < open >
+IDLE_TIMEOUT = 10.0  # s without a valid line for a client that opened but is not in rawmode
+MAX_PENDING = 128  # clients connected that have not opened a channel; one more closes the oldest
+MAX_IDS = 4096  # per-ID counters per channel; the rest is added up under "other"
+MAX_CHANNELS = 256
+OTHER_ID = "other"
+FAIR_RATE = 50_000.0  # frames/s (and burst) a sender may send before it counts as heavy
+FAIR_QUEUE = 32 << 10  # bytes queued for a receiver beyond which it lags (heavy senders wait)
+LAG_GRACE = 2.0  # s a receiver may lag before heavy senders stop waiting for it (it may be dead)
+SNDBUF = 32 << 10  # SO_SNDBUF of accepted sockets (bounds what waits in the kernel for a slow reader)
+LOG_BURST = 3  # log lines of one kind per second
 READ_SIZE = 1 << 16
 READY_RE = re.compile(r"socketcand hub on (\S+):(\d+)")  # matches connect_line()
+_OUTQ = getattr(termios, "TIOCOUTQ", 0x5411)  # SIOCOUTQ: bytes not yet acknowledged by the peer
+_INT = struct.Struct("i")
+
+AllowList: TypeAlias = "tuple[ipaddress.IPv4Network | ipaddress.IPv6Network, ...]"
 
 
-def check_host(host: str, allow_remote: bool) -> None:
-    """Raise HubError unless ``host`` is a loopback address or remote binding is allowed."""
-    if allow_remote or host == "localhost":
+def parse_allow_list(allow: str | Iterable[str] | bool | None) -> AllowList:
+    """``"10.0.0.0/8,192.168.1.5"`` (or a list of such words) -> networks; None/False/"" -> ()."""
+    if allow is None or allow is False:
+        return ()
+    if allow is True:
+        raise HubError("allow_remote needs the addresses or networks to allow (e.g. 10.0.0.0/8,192.168.1.5)")
+    words = allow.split(",") if isinstance(allow, str) else list(allow)
+    nets = []
+    for w in (w.strip() for w in words):
+        if not w:
+            continue
+        try:
+            nets.append(ipaddress.ip_network(w, strict=False))
+        except ValueError:
+            raise HubError(f"--allow-remote: {w!r} is not an address or network (e.g. 10.0.0.0/8)") from None
+    if not nets:
+        raise HubError("--allow-remote: no address or network given (e.g. 10.0.0.0/8,192.168.1.5)")
+    return tuple(nets)
+
+
+def check_host(host: str, allow_remote: str | Iterable[str] | bool | None) -> None:
+    """Raise HubError unless ``host`` is a loopback address or an allow-list of remote clients
+    is given (``allow_remote``: addresses/networks, see :func:`parse_allow_list`)."""
+    if parse_allow_list(allow_remote) or host == "localhost":
         return
     try:
         loopback = ipaddress.ip_address(host).is_loopback
@@ -89,7 +182,55 @@ def check_host(host: str, allow_remote: bool) -> None:
         loopback = False
     if not loopback:
         raise HubError(f"refusing to bind {host or '(all addresses)'}: the hub serves loopback only "
-                       f"(127.0.0.1); pass --allow-remote (allow_remote=True) to bind another address")
+                       f"(127.0.0.1); pass --allow-remote ADDRESSES (allow_remote=...) to bind another address")
+
+
+def reachable_address(host: str, allow: AllowList = ()) -> str:
+    """The address to tell clients: ``host``, or for a wildcard bind (0.0.0.0, ::, "") the
+    address this machine would use toward the first allowed network (no packet is sent)."""
+    if host not in ("", "0.0.0.0", "::"):
+        return host
+    targets = [str(n.network_address) for n in allow if not n.network_address.is_unspecified] + ["192.0.2.1"]
+    for target in targets:
+        fam = socket.AF_INET6 if ":" in target else socket.AF_INET
+        try:
+            with socket.socket(fam, socket.SOCK_DGRAM) as s:
+                s.connect((target, 9))
+                addr = s.getsockname()[0]
+            if not ipaddress.ip_address(addr).is_unspecified:
+                return str(addr)
+        except OSError:
+            continue
+    try:
+        return socket.gethostbyname(socket.gethostname())
+    except OSError:
+        return DEFAULT_HOST
+
+
+class _LogLimiter:
+    """At most :data:`LOG_BURST` lines of one kind per second; then one line with the count."""
+
+    def __init__(self) -> None:
+        self._window: dict[str, list[float | int]] = {}  # kind -> [window start, lines, suppressed]
+
+    def __call__(self, kind: str, level: int, msg: str, *args: object) -> None:
+        now = time.monotonic()
+        w = self._window.get(kind)
+        if w is None or now - w[0] >= 1.0:
+            if w is not None and w[2]:
+                log.log(level, "(%d more %s lines suppressed)", w[2], kind)
+            w = self._window[kind] = [now, 0, 0]
+        if w[1] < LOG_BURST:
+            w[1] += 1
+            log.log(level, msg, *args)
+        else:
+            w[2] += 1
+
+    def flush(self) -> None:
+        for kind, w in self._window.items():
+            if w[2]:
+                log.warning("(%d more %s lines suppressed)", w[2], kind)
+        self._window.clear()
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -108,7 +249,9 @@ class ChannelStats:
     dropped: int = 0  # frame deliveries dropped for slow clients
     clients: int = 0  # connected now
     clients_total: int = 0
-    ids: dict[str, IdStats] = dataclasses.field(default_factory=dict)  # "123" / "00000123"
+    ids: dict[str, IdStats] = dataclasses.field(default_factory=dict)  # "123" / "00000123" / "other"
+    throttled: int = 0  # times a heavy sender was paused because a receiver lagged
+    ids_other: int = 0  # distinct IDs beyond MAX_IDS, counted under "other"
 
 
 @dataclasses.dataclass
@@ -121,6 +264,7 @@ class ClientStats:
     dropped: int = 0
     malformed: int = 0
     kicked: bool = False  # disconnected for too many malformed lines
+    throttled: int = 0  # times it was paused (heavy while a receiver lagged)
 
 
 @dataclasses.dataclass
@@ -135,6 +279,12 @@ class HubStats:
     kicked: int = 0
     channels: dict[str, ChannelStats] = dataclasses.field(default_factory=dict)
     peers: list[ClientStats] = dataclasses.field(default_factory=list)
+    refused: int = 0  # connections of another user, or of an address not allowed
+    timed_out: int = 0  # handshake or idle timeout
+    evicted: int = 0  # pending clients closed for a newer one (max_pending, EMFILE)
+    throttled: int = 0
+    echo_dropped: int = 0  # < echo > answers that did not fit in the client's queue
+    accept_errors: int = 0  # accept() failures (EMFILE ...)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -150,22 +300,31 @@ class HubStats:
         lines = [f"hub: {self.uptime_s:.1f} s up, {self.clients_total} clients seen "
                  f"({self.clients} connected), {self.malformed} malformed lines, "
                  f"{self.dropped} frames dropped for slow clients, {self.kicked} clients kicked"]
+        extra = [f"{v} {k.replace('_', ' ')}" for k, v in (
+            ("refused", self.refused), ("timed_out", self.timed_out), ("evicted", self.evicted),
+            ("throttled", self.throttled), ("echo_dropped", self.echo_dropped),
+            ("accept_errors", self.accept_errors)) if v]
+        if extra:
+            lines.append("hub: " + ", ".join(extra))
         for name, ch in sorted(self.channels.items()):
             rate = ch.frames / self.uptime_s if self.uptime_s > 0 else 0.0
             lines.append(f"channel {name}: {ch.frames} frames, {ch.bytes} bytes ({rate:.1f} frames/s), "
-                         f"{ch.dropped} dropped, {ch.clients_total} clients")
-            for cid, s in sorted(ch.ids.items(), key=lambda kv: (len(kv[0]), kv[0])):
-                lines.append(f"  {cid:>8}  {s.frames:>10} frames  {s.bytes:>10} bytes")
+                         f"{ch.dropped} dropped, {ch.clients_total} clients"
+                         + (f", {ch.throttled} throttled" if ch.throttled else ""))
+            for cid, s in sorted(ch.ids.items(), key=lambda kv: (kv[0] == OTHER_ID, len(kv[0]), kv[0])):
+                more = f"  ({ch.ids_other} IDs)" if cid == OTHER_ID else ""
+                lines.append(f"  {cid:>8}  {s.frames:>10} frames  {s.bytes:>10} bytes{more}")
         return "\n".join(lines)
 
 
 #: one read's frames in a channel's batch: (sender, joined lines, n, lines, normalised IDs)
 _Batch: TypeAlias = "tuple[_Client, bytes, int, list[bytes], list[bytes]]"
+_OTHER = OTHER_ID.encode()
 
 
 class _Channel:
     __slots__ = ("name", "receivers", "batch", "dirty", "frames", "bytes", "dropped", "clients",
-                 "clients_total", "ids")
+                 "clients_total", "ids", "throttled", "ids_other", "lagging", "paused", "recheck")
 
     def __init__(self, name: str):
         self.name = name
@@ -173,7 +332,22 @@ class _Channel:
         self.batch: list[_Batch] = []  # since the last flush
         self.dirty = False
         self.frames = self.bytes = self.dropped = self.clients = self.clients_total = 0
+        self.throttled = self.ids_other = 0
         self.ids: dict[bytes, list[int]] = {}
+        self.lagging: dict[_Client, None] = {}  # receivers with more than fair_queue bytes waiting
+        self.paused: dict[_Client, None] = {}  # heavy senders not read while a receiver lags
+        self.recheck: asyncio.TimerHandle | None = None
+
+    def new_id(self, idnorm: bytes) -> list[int]:
+        """The counters for an ID not seen yet: its own while fewer than MAX_IDS, else "other"."""
+        if len(self.ids) < MAX_IDS:
+            st = self.ids[idnorm] = [0, 0]
+            return st
+        self.ids_other += 1
+        other = self.ids.get(_OTHER)
+        if other is None:
+            other = self.ids[_OTHER] = [0, 0]
+        return other
 
 
 # ----------------------------------------------------------------------------- a client
@@ -192,18 +366,29 @@ class _Client(asyncio.BufferedProtocol):
     def __init__(self, hub: Hub):
         self.hub = hub
         self.peer = "?"
+        self.peer_addr: tuple[str, int] | None = None
+        self.local_addr: tuple[str, int] | None = None
+        self.local = False  # a loopback peer (the kernel can tell whether it read its < ok >)
         self.state = STATE_HI
         self.channel: _Channel | None = None
-        self.ready = False  # may be sent frames (its < ok >s went out alone)
+        self.ready = False  # may be sent frames (its < ok >s have been consumed)
         self.closing = False
+        self.refused = False
         self.held: list[bytes] = []
         self.held_bytes = self.held_frames = 0
-        self.settle_handle: asyncio.TimerHandle | None = None
+        self.ready_at = 0.0  # loop time after which frames flow even unobserved (settle)
+        self.timer: asyncio.TimerHandle | None = None  # handshake / idle timeout, then the ready poll
         self.tail = b""
         self.skipping = False  # inside an oversized line: drop until the next '>'
-        self.streak = 0
-        self.frames_in = self.frames_out = self.dropped = self.malformed = 0
+        self.errors = 0  # the malformed-line bucket
+        self.errors_at = 0.0
+        self.frames_in = self.frames_out = self.dropped = self.malformed = self.throttled = 0
         self.kicked = False
+        self.tokens = hub.fair_rate  # the fairness bucket (frames)
+        self.tokens_at = time.monotonic()
+        self.heavy = False
+        self.lag_since = 0.0  # when its write buffer went over fair_queue (pause_writing)
+        self.paused = False  # a heavy sender whose reading is paused while a receiver lags
         #: None = every frame; else the normalised IDs this client asked for (``< rawfilter ... >``)
         self.accept: frozenset[bytes] | None = None
 
@@ -211,22 +396,57 @@ class _Client(asyncio.BufferedProtocol):
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         # a TCP server's transports are stream transports (asyncio's _SelectorSocketTransport)
         self.transport = cast(asyncio.Transport, transport)
+        peer = transport.get_extra_info("peername")
+        local = transport.get_extra_info("sockname")
+        self.peer = f"{peer[0]}:{peer[1]}" if peer else "?"
+        if peer and local:
+            self.peer_addr, self.local_addr = (peer[0], peer[1]), (local[0], local[1])
+        why = self.hub._admit(self)
+        if why is not None:
+            self.refused = self.closing = True
+            self.transport.abort()
+            self.hub._refuse(self, why)
+            return
         sock = transport.get_extra_info("socket")
         if sock is not None:
             try:
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                if self.hub.sndbuf:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.hub.sndbuf)
             except OSError:  # pragma: no cover - not a TCP socket
                 pass
-        peer = transport.get_extra_info("peername")
-        self.peer = f"{peer[0]}:{peer[1]}" if peer else "?"
+        self.transport.set_write_buffer_limits(high=self.hub.fair_queue, low=self.hub.fair_queue // 4)
         self.hub._joined(self)
+        self.timer = self.hub._loop.call_later(self.hub.handshake_timeout, self._timeout, "handshake")
         self.transport.write(HI_LINE)
 
     def connection_lost(self, exc: Exception | None) -> None:
         self.closing = True
-        if self.settle_handle is not None:
-            self.settle_handle.cancel()
-        self.hub._left(self)
+        if self.timer is not None:
+            self.timer.cancel()
+            self.timer = None
+        if not self.refused:
+            self.hub._left(self)
+            ch = self.channel
+            if ch is not None:
+                ch.lagging.pop(self, None)
+                ch.paused.pop(self, None)
+                if ch.paused:
+                    self.hub._unthrottle(ch)
+
+    def pause_writing(self) -> None:
+        """More than ``fair_queue`` bytes wait for this client: it lags (heavy senders wait)."""
+        self.lag_since = time.monotonic()
+        ch = self.channel
+        if ch is not None and not self.closing:
+            ch.lagging[self] = None
+
+    def resume_writing(self) -> None:
+        ch = self.channel
+        if ch is not None:
+            ch.lagging.pop(self, None)
+            if ch.paused:
+                self.hub._unthrottle(ch)
 
     def get_buffer(self, sizehint: int) -> memoryview:
         return self.hub._rbuf
@@ -247,7 +467,7 @@ class _Client(asyncio.BufferedProtocol):
             data = self.tail + data
         tokens = data.split(b">")
         tail = tokens.pop()
-        if len(tail) > MAX_LINE:
+        if len(tail) > MAX_LINE and len(tail) > line_limit(tail):
             self._bad("oversized line")
             tail = b""
             self.skipping = True
@@ -274,10 +494,9 @@ class _Client(asyncio.BufferedProtocol):
                     nbytes += dlc
                     st = ch.ids.get(idnorm)
                     if st is None:
-                        ch.ids[idnorm] = st = [0, 0]
+                        st = ch.new_id(idnorm)
                     st[0] += 1
                     st[1] += dlc
-                    self.streak = 0
                     continue
             self._slow(tok, lines, stamp, ids)
             if self.closing:
@@ -289,16 +508,26 @@ class _Client(asyncio.BufferedProtocol):
             self.frames_in += n
             ch.frames += n
             ch.bytes += nbytes
+            # the fairness bucket: refilled at fair_rate frames/s up to fair_rate, one token a frame
+            now = time.monotonic()
+            rate = self.hub.fair_rate
+            bucket = self.tokens + (now - self.tokens_at) * rate
+            self.tokens = bucket = (rate if bucket > rate else bucket) - n
+            self.tokens_at = now
+            self.heavy = bucket < 0
+            if self.state == STATE_OPEN:
+                self._progress()
+            if self.heavy and ch.lagging:
+                self.hub._throttle(self, ch)
             self.hub._enqueue(ch, self, b"".join(lines), n, lines, ids)
 
     # -- everything but a well-formed send
     def _slow(self, tok: bytes, lines: list[bytes], stamp: bytes, ids: list[bytes]) -> None:
         while True:
-            if len(tok) > MAX_LINE:
+            if len(tok) > MAX_LINE and len(tok) > line_limit(tok.lstrip()):
                 self._bad("oversized line")
                 return
             if self._command(tok.split(), lines, stamp, ids):
-                self.streak = 0
                 return
             i = tok.rfind(b"<")
             if i <= 0:
@@ -320,45 +549,104 @@ class _Client(asyncio.BufferedProtocol):
                 lines.append(FRAME_LINE % (idnorm, stamp, hexdata))
                 ids.append(idnorm)
                 ch.bytes += dlc
-                st = ch.ids.setdefault(idnorm, [0, 0])
+                st = ch.ids.get(idnorm)
+                if st is None:
+                    st = ch.new_id(idnorm)
                 st[0] += 1
                 st[1] += dlc
             case Open(channel=name):
+                if not self.hub._open(self, name):
+                    return False  # no room for another channel
                 self.state = STATE_OPEN
-                self.hub._open(self, name)
                 self.transport.write(OK_LINE)
+                self._progress()
             case RawMode():
                 self.state = STATE_RAW
                 self.transport.write(OK_LINE)
                 self.hub._subscribe(self)
-                self.settle_handle = self.hub._loop.call_later(self.hub.settle, self.make_ready)
+                if self.timer is not None:
+                    self.timer.cancel()
+                self.ready_at = self.hub._loop.time() + self.hub.settle
+                self.timer = self.hub._loop.call_later(READY_POLL_S if self.local else self.hub.settle,
+                                                       self._poll_ready)
             case RawFilter(accept=accept):
                 self.accept = accept
             case Echo():
-                self.transport.write(ECHO_LINE)
+                tr = self.transport
+                if tr.get_write_buffer_size() + len(ECHO_LINE) + self.held_bytes > self.hub.queue_limit:
+                    self.hub.echo_dropped += 1
+                else:
+                    tr.write(ECHO_LINE)
+                if self.state == STATE_OPEN:
+                    self._progress()
         return True
+
+    def _progress(self) -> None:
+        """A client that opened but is not in rawmode: restart its idle timeout."""
+        if self.timer is not None:
+            self.timer.cancel()
+        self.timer = self.hub._loop.call_later(self.hub.idle_timeout, self._timeout, "idle")
+
+    def _timeout(self, what: str) -> None:
+        self.timer = None
+        if self.closing or self.state == STATE_RAW:
+            return
+        self.hub.timed_out += 1
+        self.hub._log(f"{what} timeout", logging.INFO, "%s: %s timeout: closing", self.peer, what)
+        self.closing = True
+        self.transport.close()
 
     def _bad(self, what: bytes | str) -> None:
         self.malformed += 1
         self.hub.malformed += 1
-        self.streak += 1
+        now = time.monotonic()
+        leaked = int((now - self.errors_at) / ERROR_LEAK_S)
+        if leaked:
+            self.errors = max(0, self.errors - leaked)
+            self.errors_at = now if self.errors == 0 else self.errors_at + leaked * ERROR_LEAK_S
+        self.errors += 1
         if log.isEnabledFor(logging.DEBUG):
             log.debug("%s: dropped malformed line %r", self.peer, what[:80])
-        if self.streak >= self.hub.max_errors and not self.closing:
-            log.info("%s: %d malformed lines in a row: disconnecting", self.peer, self.streak)
+        if self.errors >= self.hub.max_errors and not self.closing:
+            self.hub._log("kicked", logging.INFO, "%s: %d malformed lines (%d recently): disconnecting",
+                          self.peer, self.malformed, self.errors)
             self.kicked = True
             self.hub.kicked += 1
             self.closing = True
             self.transport.close()
 
     # -- output
+    def _poll_ready(self) -> None:
+        """Until frames may flow: has a loopback client read its rawmode < ok >? (module docstring)"""
+        self.timer = None
+        if self.ready or self.closing:
+            return
+        if self.hub._loop.time() >= self.ready_at or self._ok_consumed():
+            self.make_ready()
+        else:
+            self.timer = self.hub._loop.call_later(READY_POLL_S, self._poll_ready)
+
+    def _ok_consumed(self) -> bool:
+        if not self.local or self.transport.get_write_buffer_size():
+            return False
+        sock = self.transport.get_extra_info("socket")
+        if sock is None or self.peer_addr is None or self.local_addr is None:
+            return False
+        try:
+            if _INT.unpack(fcntl.ioctl(sock.fileno(), _OUTQ, b"\0" * _INT.size))[0]:
+                return False  # not all of it reached the client's socket yet
+        except OSError:
+            return False
+        found = peer_socket(self.peer_addr, self.local_addr)
+        return found is not None and found[1] == 0
+
     def make_ready(self) -> None:
         if self.ready or self.closing:
             return
         self.ready = True
-        if self.settle_handle is not None:
-            self.settle_handle.cancel()
-            self.settle_handle = None
+        if self.timer is not None:
+            self.timer.cancel()
+            self.timer = None
         if self.held:
             self.transport.write(b"".join(self.held))
             self.frames_out += self.held_frames
@@ -386,9 +674,14 @@ class _Client(asyncio.BufferedProtocol):
             tr.write(data)
             self.frames_out += n
 
+    def queued(self) -> int:
+        """Bytes waiting for this client in the hub (held frames or the transport's buffer)."""
+        return self.held_bytes if not self.ready else self.transport.get_write_buffer_size()
+
     def _drop(self, n: int) -> None:
         if self.dropped == 0:
-            log.warning("%s: output queue full: dropping frames for this client", self.peer)
+            self.hub._log("queue full", logging.WARNING, "%s: output queue full: dropping frames for this client",
+                          self.peer)
         self.dropped += n
         ch = self.channel
         assert ch is not None  # frames are delivered to subscribed clients only
@@ -398,30 +691,49 @@ class _Client(asyncio.BufferedProtocol):
         return ClientStats(peer=self.peer, channel=self.channel.name if self.channel else None,
                            connected=not self.closing, frames_in=self.frames_in,
                            frames_out=self.frames_out, dropped=self.dropped,
-                           malformed=self.malformed, kicked=self.kicked)
+                           malformed=self.malformed, kicked=self.kicked, throttled=self.throttled)
 
 
 # ----------------------------------------------------------------------------- the hub
 
 
 class Hub:
-    """The socketcand-protocol hub: ``await start()``, ``port``, ``stats()``, ``await stop()``."""
+    """The socketcand-protocol hub: ``await start()``, ``port``, ``stats()``, ``await stop()``.
+
+    ``allow_remote``: the non-loopback addresses or networks that may connect (a string
+    ``"10.0.0.0/8,192.168.1.5"`` or a list); without it only loopback can be bound. ``same_user``
+    (default): loopback clients of another user are refused.
+    """
 
     _loop: asyncio.AbstractEventLoop  # set by start(); clients (and their callbacks) exist only after it
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = 0, *, allow_remote: bool = False,
-                 queue_limit: int = QUEUE_LIMIT, settle: float = SETTLE_S, max_errors: int = MAX_ERRORS):
+    def __init__(self, host: str = DEFAULT_HOST, port: int = 0, *,
+                 allow_remote: str | Iterable[str] | bool | None = None,
+                 queue_limit: int = QUEUE_LIMIT, settle: float = SETTLE_S, max_errors: int = MAX_ERRORS,
+                 handshake_timeout: float = HANDSHAKE_TIMEOUT, idle_timeout: float = IDLE_TIMEOUT,
+                 max_pending: int = MAX_PENDING, fair_rate: float = FAIR_RATE, fair_queue: int = FAIR_QUEUE,
+                 lag_grace: float = LAG_GRACE, sndbuf: int = SNDBUF, same_user: bool = True):
         check_host(host, allow_remote)
+        self.allow = parse_allow_list(allow_remote)
         self.host = host
         self._requested_port = self._port = port
         self.queue_limit = queue_limit
         self.settle = settle
         self.max_errors = max_errors
-        self.malformed = 0
-        self.kicked = 0
-        self.clients_total = 0
+        self.handshake_timeout = handshake_timeout
+        self.idle_timeout = idle_timeout
+        self.max_pending = max_pending
+        self.fair_rate = fair_rate
+        self.fair_queue = fair_queue
+        self.lag_grace = lag_grace
+        self.sndbuf = sndbuf
+        self.uid: int | None = os.geteuid() if same_user else None
+        self.malformed = self.kicked = self.clients_total = 0
+        self.refused = self.timed_out = self.evicted = self.echo_dropped = self.accept_errors = 0
+        self.throttled = 0
         self._channels: dict[str, _Channel] = {}
         self._clients: set[_Client] = set()
+        self._pending: dict[_Client, None] = {}  # not opened yet, oldest first
         self._departed: collections.deque[ClientStats] = collections.deque(maxlen=256)
         self._dirty: list[_Channel] = []
         self._flush_handle: asyncio.Handle | None = None
@@ -429,9 +741,12 @@ class Hub:
         self._started = 0.0
         self._rbuf = memoryview(bytearray(READ_SIZE))  # shared by all clients: reads are sequential
         self._all_gone: asyncio.Event | None = None
+        self._log = _LogLimiter()
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
+        _raise_nofile()
+        self._loop.set_exception_handler(self._loop_error)
         try:
             self._server = await self._loop.create_server(lambda: _Client(self), self.host,
                                                           self._requested_port, reuse_address=True)
@@ -441,6 +756,10 @@ class Hub:
         self._port = self._server.sockets[0].getsockname()[1]
         self._started = time.monotonic()
         log.info("listening on %s:%d", self.host, self._port)
+        if self.allow:
+            log.warning("clients from %s may connect: the socketcand protocol has no authentication, "
+                        "anyone at those addresses can read and write the bus",
+                        ", ".join(str(n) for n in self.allow))
 
     @property
     def port(self) -> int:
@@ -465,27 +784,87 @@ class Hub:
                 await asyncio.sleep(0)
         await self._server.wait_closed()
         self._server = None
+        self._log.flush()
 
     def stats(self) -> HubStats:
         chans = {}
         for name, ch in self._channels.items():
             ids = {k.decode(): IdStats(frames=v[0], bytes=v[1]) for k, v in ch.ids.items()}
             chans[name] = ChannelStats(frames=ch.frames, bytes=ch.bytes, dropped=ch.dropped,
-                                       clients=ch.clients, clients_total=ch.clients_total, ids=ids)
+                                       clients=ch.clients, clients_total=ch.clients_total, ids=ids,
+                                       throttled=ch.throttled, ids_other=ch.ids_other)
         peers = list(self._departed) + [c.snapshot() for c in self._clients]
         return HubStats(uptime_s=time.monotonic() - self._started if self._started else 0.0,
                         clients=len(self._clients), clients_total=self.clients_total,
                         malformed=self.malformed, dropped=sum(c.dropped for c in chans.values()),
-                        kicked=self.kicked, channels=chans, peers=peers)
+                        kicked=self.kicked, channels=chans, peers=peers, refused=self.refused,
+                        timed_out=self.timed_out, evicted=self.evicted, throttled=self.throttled,
+                        echo_dropped=self.echo_dropped, accept_errors=self.accept_errors)
+
+    # -- who may connect
+    def _admit(self, c: _Client) -> str | None:
+        """None if ``c`` may connect, else why not."""
+        if c.peer_addr is None or c.local_addr is None:
+            return "no peer address"
+        try:
+            addr = ipaddress.ip_address(c.peer_addr[0].split("%")[0])
+        except ValueError:
+            return "unknown peer address"
+        mapped = getattr(addr, "ipv4_mapped", None)
+        if mapped is not None:
+            addr = mapped
+        if not addr.is_loopback:
+            if any(addr in net for net in self.allow):
+                return None
+            return "address not in the allow-list (--allow-remote)"
+        c.local = True
+        if self.uid is None:
+            return None
+        found = peer_socket(c.peer_addr, c.local_addr)
+        if found is None and mapped is not None:  # an IPv4 client of a dual-stack socket
+            found = peer_socket((str(mapped), c.peer_addr[1]),
+                                (c.local_addr[0].removeprefix("::ffff:"), c.local_addr[1]))
+        if found is None:
+            return "cannot tell which user owns it"
+        if found[0] != self.uid:
+            return f"owned by uid {found[0]}, the hub serves uid {self.uid} only"
+        return None
+
+    def _refuse(self, c: _Client, why: str) -> None:
+        self.refused += 1
+        self._log("refused", logging.WARNING, "%s: connection refused: %s", c.peer, why)
+
+    def _loop_error(self, loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        msg = str(context.get("message", ""))
+        if "accept" in msg:
+            self.accept_errors += 1
+            self._evict_oldest(8)  # free descriptors (asyncio retries the accept in a second)
+            self._log("accept error", logging.WARNING, "accept failed (%s): closed the oldest unopened clients",
+                      context.get("exception") or msg)
+            return
+        self._log("event loop error", logging.ERROR, "event loop: %s: %s", msg, context.get("exception"))
+
+    def _evict_oldest(self, n: int = 1) -> None:
+        for c in list(self._pending)[:n]:
+            self._pending.pop(c, None)
+            self.evicted += 1
+            self._log("evicted", logging.INFO, "%s: closed: too many clients that have not opened a channel",
+                      c.peer)
+            c.closing = True
+            c.transport.abort()
 
     # -- called by _Client
     def _joined(self, c: _Client) -> None:
         self._clients.add(c)
         self.clients_total += 1
+        self._pending[c] = None
+        if len(self._pending) > self.max_pending:
+            self._evict_oldest()
         log.debug("%s: connected", c.peer)
 
     def _left(self, c: _Client) -> None:
         self._clients.discard(c)
+        self._pending.pop(c, None)
         ch = c.channel
         if ch is not None:
             ch.clients -= 1
@@ -496,13 +875,20 @@ class Hub:
         if not self._clients and self._all_gone is not None:
             self._all_gone.set()
 
-    def _open(self, c: _Client, name: str) -> None:
+    def _open(self, c: _Client, name: str) -> bool:
         ch = self._channels.get(name)
         if ch is None:
+            if len(self._channels) >= MAX_CHANNELS:
+                for old in [k for k, v in self._channels.items() if v.clients == 0]:
+                    del self._channels[old]
+                if len(self._channels) >= MAX_CHANNELS:
+                    return False
             ch = self._channels[name] = _Channel(name)
         ch.clients += 1
         ch.clients_total += 1
         c.channel = ch
+        self._pending.pop(c, None)
+        return True
 
     def _subscribe(self, c: _Client) -> None:
         ch = c.channel
@@ -547,12 +933,60 @@ class Hub:
                 else:
                     c.deliver(everything, total)
 
+    # -- fairness (module docstring)
+    def _live_laggers(self, ch: _Channel, sender: _Client | None) -> bool:
+        """Is a receiver of ``ch`` (other than ``sender``) lagging, and not for longer than
+        ``lag_grace`` (a client that stopped reading must not stall a sender for ever)?"""
+        now = time.monotonic()
+        return any(r is not sender and now - r.lag_since < self.lag_grace for r in ch.lagging)
+
+    def _throttle(self, sender: _Client, ch: _Channel) -> None:
+        if sender.paused or not self._live_laggers(ch, sender):
+            return
+        sender.paused = True
+        sender.throttled += 1
+        ch.throttled += 1
+        self.throttled += 1
+        ch.paused[sender] = None
+        sender.transport.pause_reading()
+        self._log("throttled", logging.INFO, "%s: sending above %.0f frames/s while a receiver lags: "
+                  "not read until it catches up", sender.peer, self.fair_rate)
+        if ch.recheck is None:
+            ch.recheck = self._loop.call_later(self.lag_grace, self._recheck, ch)
+
+    def _recheck(self, ch: _Channel) -> None:
+        ch.recheck = None
+        if ch.paused:
+            self._unthrottle(ch)
+            if ch.paused:
+                ch.recheck = self._loop.call_later(self.lag_grace / 4, self._recheck, ch)
+
+    def _unthrottle(self, ch: _Channel) -> None:
+        for s in list(ch.paused):
+            if not self._live_laggers(ch, s):
+                del ch.paused[s]
+                s.paused = False
+                if not s.closing:
+                    s.transport.resume_reading()
+
     @staticmethod
     def _deliver_filtered(c: _Client, accept: frozenset[bytes], batch: list[_Batch]) -> None:
         lines = [line for sender, _, _, ls, ids in batch if sender is not c
                  for line, cid in zip(ls, ids, strict=False) if cid in accept]
         if lines:
             c.deliver(b"".join(lines), len(lines))
+
+
+def _raise_nofile() -> None:
+    """Raise this process's open-file limit to its hard limit (idle sockets must not lock out a node)."""
+    try:
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        if hard == resource.RLIM_INFINITY:
+            hard = max(soft, 1 << 20)
+        if soft < hard:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+    except (OSError, ValueError):  # pragma: no cover - not allowed: keep the soft limit
+        pass
 
 
 # ----------------------------------------------------------------------------- how to connect
@@ -566,4 +1000,3 @@ def connect_line(host: str, port: int, channel: str = DEFAULT_CHANNEL) -> str:
             f"host='{host}', port={port}, tcp_tune=True), or CAN_INTERFACE=socketcand CAN_CHANNEL={channel} "
             f"CAN_CONFIG='{cfg}', or: python -m can.logger -i socketcand -c {channel} "
             f"--bus-kwargs host={host} port={port} tcp_tune=True")
-

@@ -1,5 +1,9 @@
 """Run the socketcand-protocol hub (the virtual CAN bus) on 127.0.0.1.
 
+Only clients of the user running it are served; ``--allow-remote ADDRESSES`` lets the listed
+addresses or networks in (and allows binding another address), with a warning on stderr, and
+the connect line then names an address this machine is reachable at (never 0.0.0.0).
+
 The command line of the hub (:class:`bus.hub.Hub`): ``ecu-sim bus`` and ``python -m bus.hub_cli``
 serve until SIGINT/SIGTERM, printing first :func:`bus.hub.connect_line` (where the hub is and how
 to connect to it) and at the end the per-channel, per-ID counters; exit status 0, or 2 when the
@@ -19,7 +23,17 @@ import os
 import signal
 import sys
 
-from bus.hub import DEFAULT_HOST, DEFAULT_PORT, QUEUE_LIMIT, Hub, HubError, connect_line
+from bus.hub import (
+    DEFAULT_HOST,
+    DEFAULT_PORT,
+    HANDSHAKE_TIMEOUT,
+    IDLE_TIMEOUT,
+    QUEUE_LIMIT,
+    Hub,
+    HubError,
+    connect_line,
+    reachable_address,
+)
 
 __all__ = ["STATS_PREFIX", "add_arguments", "main", "run"]
 
@@ -30,8 +44,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=DEFAULT_HOST, help="address to bind (default: 127.0.0.1)")
     parser.add_argument("--port", type=int, default=DEFAULT_PORT,
                         help=f"TCP port (default: {DEFAULT_PORT}; 0 = any free port)")
-    parser.add_argument("--allow-remote", action="store_true",
-                        help="allow binding an address other than loopback")
+    parser.add_argument("--allow-remote", metavar="ADDRESSES", default=None,
+                        help="let clients from these addresses or networks connect (comma-separated, e.g. "
+                             "10.0.0.0/8,192.168.1.5) and allow binding another address than loopback; the "
+                             "socketcand protocol has no authentication")
+    parser.add_argument("--handshake-timeout", type=float, default=HANDSHAKE_TIMEOUT,
+                        help=f"seconds from connecting to '< open >' (default: {HANDSHAKE_TIMEOUT:g})")
+    parser.add_argument("--idle-timeout", type=float, default=IDLE_TIMEOUT,
+                        help="seconds a client that opened but is not in rawmode may stay silent "
+                             f"(default: {IDLE_TIMEOUT:g}; rawmode clients never time out)")
     parser.add_argument("--queue-limit", type=int, default=QUEUE_LIMIT,
                         help="bytes queued per client before its frames are dropped")
     parser.add_argument("--stats-json", action="store_true",
@@ -51,15 +72,20 @@ def _print_stats_json(hub: Hub) -> None:
 
 
 async def _serve(args: argparse.Namespace) -> None:
-    hub = Hub(args.host, args.port, allow_remote=args.allow_remote, queue_limit=args.queue_limit)
+    hub = Hub(args.host, args.port, allow_remote=args.allow_remote, queue_limit=args.queue_limit,
+              handshake_timeout=args.handshake_timeout, idle_timeout=args.idle_timeout)
     await hub.start()
+    if hub.allow:
+        print(f"ecu-sim bus: warning: clients from {', '.join(str(n) for n in hub.allow)} may connect; the "
+              "socketcand protocol has no authentication: anyone at those addresses can read and write the bus",
+              file=sys.stderr, flush=True)
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     if args.stats_json:
         loop.add_signal_handler(signal.SIGUSR1, _print_stats_json, hub)
-    _say(connect_line(args.host, hub.port))
+    _say(connect_line(reachable_address(args.host, hub.allow), hub.port))
     try:
         await stop.wait()
     finally:

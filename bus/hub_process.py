@@ -45,13 +45,15 @@ class HubProcess:
     dies without cleaning up (even by SIGKILL).
     """
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = 0, *, allow_remote: bool = False,
-                 queue_limit: int | None = None, ready_timeout: float = 10.0):
+    def __init__(self, host: str = DEFAULT_HOST, port: int = 0, *, allow_remote: str | None = None,
+                 queue_limit: int | None = None, ready_timeout: float = 10.0, extra_args: list[str] | None = None):
+        """``allow_remote``: the allow-list (``--allow-remote``); ``extra_args``: more hub_cli options."""
         check_host(host, allow_remote)
         self.host = host
         self._argv = [sys.executable, "-m", "bus.hub_cli", "--host", host, "--port", str(port), "--stats-json"]
         if allow_remote:
-            self._argv.append("--allow-remote")
+            self._argv += ["--allow-remote", allow_remote]
+        self._argv += extra_args or []
         if queue_limit is not None:
             self._argv += ["--queue-limit", str(queue_limit)]
         self._ready_timeout = ready_timeout

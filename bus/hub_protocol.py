@@ -12,14 +12,15 @@ A line is ``<``, whitespace-separated tokens, ``>``. What a client may send, by 
   (<= 0x7FF), 8 digits extended (<= 0x1FFFFFFF); DLC 0..8, as many data bytes of 1-2 hex digits;
 - ``< rawfilter [ID ...] >`` (RAW): the hub's one extension of the protocol (stock clients never
   send it): receive only these IDs; no ID = every frame again;
-- ``< echo >`` (any state): the hub answers ``< echo >``.
+- ``< echo >`` (OPEN, RAW): the hub answers ``< echo >`` (before ``open`` it is malformed).
 
 What the hub writes: ``< hi >`` on connect, the ``< ok >``/``< echo >`` answers, and one
 ``< frame ID SEC.USEC DATA >`` line per frame (:data:`FRAME_LINE`: the normalised ID, the
 hub's receive time, the data as contiguous upper-case hex).
 
-Anything else (and any line longer than :data:`MAX_LINE` bytes) is malformed: :func:`parse_command`
-returns None for it. :func:`parse_send` is the hot path, which the server calls directly.
+Anything else (and any line longer than :data:`MAX_LINE` bytes, or :data:`MAX_RAWFILTER_LINE`
+for ``rawfilter``: :func:`line_limit`) is malformed: :func:`parse_command` returns None for it.
+:func:`parse_send` is the hot path, which the server calls directly.
 """
 
 from __future__ import annotations
@@ -27,11 +28,13 @@ from __future__ import annotations
 import dataclasses
 from typing import TypeAlias
 
-__all__ = ["ECHO_LINE", "FRAME_LINE", "HI_LINE", "MAX_CHANNEL_NAME", "MAX_LINE", "OK_LINE", "STAMP_FORMAT",
-           "STATE_HI", "STATE_OPEN", "STATE_RAW", "Command", "Echo", "Open", "RawFilter", "RawMode", "Send",
-           "frame_line", "parse_command", "parse_send"]
+__all__ = ["ECHO_LINE", "FRAME_LINE", "HI_LINE", "MAX_CHANNEL_NAME", "MAX_LINE", "MAX_RAWFILTER_LINE", "OK_LINE",
+           "STAMP_FORMAT", "STATE_HI", "STATE_OPEN", "STATE_RAW", "Command", "Echo", "Open", "RawFilter", "RawMode",
+           "Send",
+           "frame_line", "line_limit", "parse_command", "parse_send"]
 
 MAX_LINE = 200  # bytes without '>' before a line counts as oversized
+MAX_RAWFILTER_LINE = 1 << 16  # ... except a ``< rawfilter ... >`` line (up to ~13,000 IDs)
 MAX_CHANNEL_NAME = 64
 
 STATE_HI, STATE_OPEN, STATE_RAW = 0, 1, 2  # a client's state: connected, channel open, rawmode
@@ -44,6 +47,15 @@ STAMP_FORMAT = b"%.6f"  # % time.time(): SEC.USEC
 
 _HEX = b"0123456789abcdefABCDEF"
 _DLC = {b"%d" % i: i for i in range(9)}
+_SEPS = {i: b" " * (i - 1) for i in range(1, 9)}
+
+
+def line_limit(head: bytes) -> int:
+    """The longest a line beginning with ``head`` (no ``>`` yet) may grow: :data:`MAX_LINE`, or
+    :data:`MAX_RAWFILTER_LINE` for ``< rawfilter ...`` (a node may name hundreds of IDs)."""
+    if head.split(None, 2)[:2] == [b"<", b"rawfilter"]:
+        return MAX_RAWFILTER_LINE
+    return MAX_LINE
 
 
 def frame_line(can_id: bytes, stamp: bytes, data: bytes) -> bytes:
@@ -55,7 +67,9 @@ def parse_send(parts: list[bytes]) -> tuple[bytes, int, bytes] | None:
     """``[b"<", b"send", ID, DLC, *bytes]`` -> (normalised ID, DLC, contiguous upper hex) or None.
 
     IDs of 1-3 hex digits are standard (<= 0x7FF), 8 digits extended (<= 0x1FFFFFFF); the DLC is
-    0..8 and must match the number of data bytes (1-2 hex digits each).
+    0..8 and there are exactly DLC data bytes, each one token of 1 or 2 hex digits (python-can's
+    stock client writes ``f"{byte:x}"``, one digit below 0x10). ``2 123 4`` is refused, never read
+    as ``12 34``.
     """
     cid, dlc_txt = parts[2], parts[3]
     n = len(cid)
@@ -73,8 +87,12 @@ def parse_send(parts: list[bytes]) -> tuple[bytes, int, bytes] | None:
         idnorm = b"%03X" % value
     else:
         return None
-    data = b"".join(parts[4:])
-    if len(data) != 2 * dlc:
+    if not dlc:
+        return idnorm, 0, b""
+    joined = b" ".join(parts[4:])
+    if len(joined) == 3 * dlc - 1 and joined[2::3] == _SEPS[dlc]:  # every byte two digits (the hot path)
+        data = joined.replace(b" ", b"")
+    else:
         if any(len(p) > 2 for p in parts[4:]):
             return None
         data = b"".join(p.rjust(2, b"0") for p in parts[4:])
@@ -149,6 +167,6 @@ def parse_command(parts: list[bytes], state: int) -> Command | None:
                 return None
             accept.add(norm[0])
         return RawFilter(frozenset(accept) if accept else None)
-    if cmd == b"echo" and n == 2:
+    if cmd == b"echo" and n == 2 and state != STATE_HI:
         return _ECHO
     return None

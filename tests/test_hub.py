@@ -493,7 +493,9 @@ def test_non_loopback_host_is_refused():
     for host in ("0.0.0.0", "", "192.0.2.1", "example.com"):
         with pytest.raises(HubError, match="--allow-remote"):
             Hub(host)
-    Hub("0.0.0.0", allow_remote=True)  # allowed when asked explicitly (not started)
+    Hub("0.0.0.0", allow_remote="192.0.2.0/24")  # allowed with an allow-list (not started)
+    with pytest.raises(HubError, match="allow"):
+        Hub("0.0.0.0", allow_remote=True)  # an allow-list, not a yes
     Hub("localhost"), Hub("127.0.0.2"), Hub("::1")
     proc = subprocess.run([sys.executable, "-m", "bus.hub_cli", "--host", "0.0.0.0", "--port", "0"],
                           capture_output=True, text=True, timeout=20, cwd=ROOT)
