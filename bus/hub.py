@@ -58,8 +58,8 @@ Robustness rules (DESIGN section 2; issue 11):
   dropped when it is full); frames that do not fit are dropped for that client only, and
   counted. The per-ID table of a channel keeps :data:`MAX_IDS` IDs, the rest is added up under
   ``other``; at most :data:`MAX_CHANNELS` channels exist (empty ones are forgotten first);
-- **fairness.** Every sender has a token bucket of ``fair_rate`` (50,000) frames/s, burst the
-  same: a sender above it is *heavy*. A receiver with more than ``fair_queue`` (32 KiB) waiting
+- **fairness.** Every sender has a token bucket of ``fair_rate`` (50,000) frames/s, burst
+  ``fair_burst`` (2,000 frames): a sender above it is *heavy*. A receiver with more than ``fair_queue`` (32 KiB) waiting
   in its write buffer *lags* (asyncio's ``pause_writing``; ``resume_writing`` below a quarter
   of it). While a receiver of its channel lags, a heavy sender is not read (``pause_reading``:
   TCP pushes back on it, it loses nothing) until every receiver has caught up; a receiver that
@@ -117,7 +117,8 @@ from bus.hub_protocol import (
 )
 from bus.peercred import peer_socket
 
-__all__ = ["DEFAULT_CHANNEL", "DEFAULT_HOST", "DEFAULT_PORT", "FAIR_QUEUE", "FAIR_RATE", "HANDSHAKE_TIMEOUT",
+__all__ = ["DEFAULT_CHANNEL", "DEFAULT_HOST", "DEFAULT_PORT", "FAIR_BURST", "FAIR_QUEUE", "FAIR_RATE",
+           "HANDSHAKE_TIMEOUT",
            "IDLE_TIMEOUT", "MAX_CHANNELS", "MAX_ERRORS", "MAX_IDS", "MAX_PENDING", "QUEUE_LIMIT", "READY_RE",
            "SETTLE_S", "ChannelStats", "ClientStats", "Hub", "HubError", "HubStats", "IdStats", "check_host",
            "connect_line", "parse_allow_list", "reachable_address"]
@@ -138,7 +139,8 @@ MAX_PENDING = 128  # clients connected that have not opened a channel; one more 
 MAX_IDS = 4096  # per-ID counters per channel; the rest is added up under "other"
 MAX_CHANNELS = 256
 OTHER_ID = "other"
-FAIR_RATE = 50_000.0  # frames/s (and burst) a sender may send before it counts as heavy
+FAIR_RATE = 50_000.0  # frames/s a sender may send before it counts as heavy ...
+FAIR_BURST = 2_000.0  # ... after a burst of this many (a lockstep step of 63 followers is ~200)
 FAIR_QUEUE = 32 << 10  # bytes queued for a receiver beyond which it lags (heavy senders wait)
 LAG_GRACE = 2.0  # s a receiver may lag before heavy senders stop waiting for it (it may be dead)
 SNDBUF = 32 << 10  # SO_SNDBUF of accepted sockets (bounds what waits in the kernel for a slow reader)
@@ -384,7 +386,7 @@ class _Client(asyncio.BufferedProtocol):
         self.errors_at = 0.0
         self.frames_in = self.frames_out = self.dropped = self.malformed = self.throttled = 0
         self.kicked = False
-        self.tokens = hub.fair_rate  # the fairness bucket (frames)
+        self.tokens = hub.fair_burst  # the fairness bucket (frames)
         self.tokens_at = time.monotonic()
         self.heavy = False
         self.lag_since = 0.0  # when its write buffer went over fair_queue (pause_writing)
@@ -508,11 +510,12 @@ class _Client(asyncio.BufferedProtocol):
             self.frames_in += n
             ch.frames += n
             ch.bytes += nbytes
-            # the fairness bucket: refilled at fair_rate frames/s up to fair_rate, one token a frame
+            # the fairness bucket: refilled at fair_rate frames/s up to fair_burst, one token a frame
             now = time.monotonic()
-            rate = self.hub.fair_rate
-            bucket = self.tokens + (now - self.tokens_at) * rate
-            self.tokens = bucket = (rate if bucket > rate else bucket) - n
+            hub = self.hub
+            bucket = self.tokens + (now - self.tokens_at) * hub.fair_rate
+            burst = hub.fair_burst
+            self.tokens = bucket = (burst if bucket > burst else bucket) - n
             self.tokens_at = now
             self.heavy = bucket < 0
             if self.state == STATE_OPEN:
@@ -711,7 +714,8 @@ class Hub:
                  allow_remote: str | Iterable[str] | bool | None = None,
                  queue_limit: int = QUEUE_LIMIT, settle: float = SETTLE_S, max_errors: int = MAX_ERRORS,
                  handshake_timeout: float = HANDSHAKE_TIMEOUT, idle_timeout: float = IDLE_TIMEOUT,
-                 max_pending: int = MAX_PENDING, fair_rate: float = FAIR_RATE, fair_queue: int = FAIR_QUEUE,
+                 max_pending: int = MAX_PENDING, fair_rate: float = FAIR_RATE, fair_burst: float = FAIR_BURST,
+                 fair_queue: int = FAIR_QUEUE,
                  lag_grace: float = LAG_GRACE, sndbuf: int = SNDBUF, same_user: bool = True):
         check_host(host, allow_remote)
         self.allow = parse_allow_list(allow_remote)
@@ -724,6 +728,7 @@ class Hub:
         self.idle_timeout = idle_timeout
         self.max_pending = max_pending
         self.fair_rate = fair_rate
+        self.fair_burst = fair_burst
         self.fair_queue = fair_queue
         self.lag_grace = lag_grace
         self.sndbuf = sndbuf
@@ -749,7 +754,7 @@ class Hub:
         self._loop.set_exception_handler(self._loop_error)
         try:
             self._server = await self._loop.create_server(lambda: _Client(self), self.host,
-                                                          self._requested_port, reuse_address=True)
+                                                          self._requested_port, reuse_address=True, backlog=1024)
         except OSError as exc:
             why = os.strerror(exc.errno) if exc.errno else str(exc)
             raise HubError(f"cannot bind {self.host}:{self._requested_port}: {why.lower()}") from None
