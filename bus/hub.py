@@ -59,15 +59,15 @@ Robustness rules (DESIGN section 2; issue 11):
   counted. The per-ID table of a channel keeps :data:`MAX_IDS` IDs, the rest is added up under
   ``other``; at most :data:`MAX_CHANNELS` channels exist (empty ones are forgotten first);
 - **fairness.** Every sender has a token bucket of ``fair_rate`` (50,000) frames/s, burst
-  ``fair_burst`` (2,000 frames): a sender above it is *heavy*. A receiver with more than ``fair_queue`` (32 KiB) waiting
+  ``fair_burst`` (2,000 frames): a sender above it is *heavy*. A receiver with more than ``fair_queue`` (64 KiB) waiting
   in its write buffer *lags* (asyncio's ``pause_writing``; ``resume_writing`` below a quarter
   of it). While a receiver of its channel lags, a heavy sender is not read (``pause_reading``:
   TCP pushes back on it, it loses nothing) until every receiver has caught up; a receiver that
   has lagged for more than ``lag_grace`` (2 s) no longer holds anyone back (it may have stopped
   reading: its frames are then dropped at ``queue_limit``, as before). Each pause is counted
-  (``throttled``, per sender, channel and hub). Accepted sockets get SO_SNDBUF 32 KiB, so
-  little of a flood waits in the kernel either: a well-behaved pair's frames wait behind at
-  most ~200 KiB of it, never ``queue_limit``, and none is dropped. Senders below the rate
+  (``throttled``, per sender, channel and hub). Accepted sockets get SO_SNDBUF 64 KiB (the
+  kernel doubles it), so little of a flood waits in the kernel either: a well-behaved pair's
+  frames wait behind at most ~300 KiB of it, never ``queue_limit``, and none is dropped. Senders below the rate
   (every node of a run) are never paused;
 - log lines of one kind are rate-limited (:class:`_LogLimiter`: 3 a second, then a count of
   the suppressed ones).
@@ -141,9 +141,9 @@ MAX_CHANNELS = 256
 OTHER_ID = "other"
 FAIR_RATE = 50_000.0  # frames/s a sender may send before it counts as heavy ...
 FAIR_BURST = 2_000.0  # ... after a burst of this many (a lockstep step of 63 followers is ~200)
-FAIR_QUEUE = 32 << 10  # bytes queued for a receiver beyond which it lags (heavy senders wait)
+FAIR_QUEUE = 64 << 10  # bytes queued for a receiver beyond which it lags (heavy senders wait)
 LAG_GRACE = 2.0  # s a receiver may lag before heavy senders stop waiting for it (it may be dead)
-SNDBUF = 32 << 10  # SO_SNDBUF of accepted sockets (bounds what waits in the kernel for a slow reader)
+SNDBUF = 64 << 10  # SO_SNDBUF of accepted sockets (bounds what waits in the kernel for a slow reader)
 LOG_BURST = 3  # log lines of one kind per second
 READ_SIZE = 1 << 16
 READY_RE = re.compile(r"socketcand hub on (\S+):(\d+)")  # matches connect_line()

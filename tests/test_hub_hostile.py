@@ -548,10 +548,10 @@ def measure_flood_fairness(port: int, n: int = 1400, seconds: float = 2.0) -> tu
 def test_a_flooding_client_cannot_make_a_well_behaved_pair_lose_frames(hub):
     # A raw client blasting as fast as it can for ~2.5 s while a stock python-can pair exchanges
     # 1,400 frames (700/s). The flooder is heavy (> 50,000 frames/s) and is not read while the
-    # stock receiver lags (> 32 KiB queued), so the receiver's backlog is at most that plus the
-    # kernel's buffers (SO_SNDBUF 32 KiB = 64 KiB, and the receiver's window): ~250 KiB of
-    # 41-byte lines ~ 6,000 frames, which the stock client (~40,000-80,000 frames/s here) reads
-    # in < 150 ms. Before: 250 of 1,400 lost, 1.2 s latency.
+    # stock receiver lags (> 64 KiB queued), so the receiver's backlog is at most that plus the
+    # kernel's buffers (SO_SNDBUF 64 KiB = 128 KiB, and the receiver's window ~64-128 KiB):
+    # ~300 KiB of 41-byte lines ~ 7,500 frames, which the stock client (~40,000-80,000 frames/s
+    # here) reads in < 200 ms; measured p99 30-75 ms. Before: 250 of 1,400 lost, 1.2 s latency.
     lost, p99, flooded = measure_flood_fairness(hub.port)
     stats = hub.stats()
     assert flooded > 100_000  # it did flood
