@@ -520,7 +520,8 @@ class Supervisor:
         hub = self.nodes.get("hub")
         if hub is not None and "stats" in hub.last:
             st = hub.last["stats"]
-            summary["run"]["hub"] = {k: st.get(k) for k in ("malformed", "kicked", "clients_total") if k in st}
+            keys = ("malformed", "kicked", "clients_total", "refused", "timed_out", "evicted", "throttled")
+            summary["run"]["hub"] = {k: st.get(k) for k in keys if k in st}
             summary["run"]["hub"]["dropped"] = sum(c.get("dropped", 0) for c in st.get("channels", {}).values())
         log_path = self.folder / "bus.log"
         if log_path.is_file():
