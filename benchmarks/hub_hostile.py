@@ -25,8 +25,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from bus.hub_process import HubProcess  # noqa: E402
 from test_hub_hostile import measure_first_frame, measure_flood_fairness, rss_kb  # noqa: E402
+
+from bus.hub_process import HubProcess  # noqa: E402
 
 
 def _open(port: int, rcvbuf: int | None = None) -> socket.socket:

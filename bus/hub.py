@@ -63,7 +63,7 @@ Robustness rules (DESIGN section 2; issue 11):
   in its write buffer *lags* (asyncio's ``pause_writing``; ``resume_writing`` below a quarter
   of it). While a receiver of its channel lags, a heavy sender is not read (``pause_reading``:
   TCP pushes back on it, it loses nothing) until every receiver has caught up; a receiver that
-  has lagged for more than ``lag_grace`` (2 s) no longer holds anyone back (it may have stopped
+  has lagged for more than ``lag_grace`` (0.5 s) no longer holds anyone back (it may have stopped
   reading: its frames are then dropped at ``queue_limit``, as before). Each pause is counted
   (``throttled``, per sender, channel and hub). Accepted sockets get SO_SNDBUF 64 KiB (the
   kernel doubles it), so little of a flood waits in the kernel either: a well-behaved pair's
@@ -142,7 +142,7 @@ OTHER_ID = "other"
 FAIR_RATE = 50_000.0  # frames/s a sender may send before it counts as heavy ...
 FAIR_BURST = 2_000.0  # ... after a burst of this many (a lockstep step of 63 followers is ~200)
 FAIR_QUEUE = 64 << 10  # bytes queued for a receiver beyond which it lags (heavy senders wait)
-LAG_GRACE = 2.0  # s a receiver may lag before heavy senders stop waiting for it (it may be dead)
+LAG_GRACE = 0.5  # s a receiver may lag before heavy senders stop waiting for it (it may not read)
 SNDBUF = 64 << 10  # SO_SNDBUF of accepted sockets (bounds what waits in the kernel for a slow reader)
 LOG_BURST = 3  # log lines of one kind per second
 READ_SIZE = 1 << 16

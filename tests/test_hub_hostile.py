@@ -84,7 +84,8 @@ class Raw:
         self.sock.settimeout(5)
         self.sock.connect((host, port))
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.peer = "%s:%d" % self.sock.getsockname()
+        host, port_ = self.sock.getsockname()
+        self.peer = f"{host}:{port_}"
         self.eof = False
 
     def expect(self, text: bytes) -> None:
@@ -146,7 +147,8 @@ _TOKENS = st.sampled_from([b"<", b">", b"send", b"open", b"rawmode", b"rawfilter
 
 
 @settings(max_examples=400, deadline=None)
-@given(st.lists(st.one_of(_TOKENS, st.binary(max_size=12)), max_size=14), st.sampled_from([STATE_HI, STATE_OPEN, STATE_RAW]))
+@given(st.lists(st.one_of(_TOKENS, st.binary(max_size=12)), max_size=14),
+       st.sampled_from([STATE_HI, STATE_OPEN, STATE_RAW]))
 def test_the_grammar_never_raises_and_only_accepts_what_it_should(words, state):
     parts = b" ".join(words).split()
     cmd = parse_command(parts, state)
