@@ -74,6 +74,15 @@ class RunError(EcuSimError):
     """A run that did not complete (a node died, a step timed out)."""
 
 
+class OutputError(RunError):
+    """A file of the run's output could not be written (disk full, file too large, read-only
+    folder); the message names the file.  What could be written is kept complete."""
+
+    def __init__(self, message: str, path: object = None) -> None:
+        super().__init__(message)
+        self.path = path
+
+
 def exit_status(exc: BaseException) -> int | None:
     """The exit status for an error that ends a command, None for an unexpected one."""
     if isinstance(exc, EcuSimError):

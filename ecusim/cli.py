@@ -13,10 +13,10 @@ from typing import Any
 
 from bus import busload, dbcgen, hub_cli, recorder, sniffer
 from bus.cli_common import ScenarioBus
-from bus.errors import ConfigError, exit_status
+from bus.errors import ConfigError, DbcError, exit_status
 from ecusim import analysis, compare, node_cli, params
-from ecusim.metrics import write_run
-from ecusim.scenario import Scenario, ScenarioError, load_scenario
+from ecusim.metrics import write_figures_safely, write_run
+from ecusim.scenario import Scenario, ScenarioError, load_scenario, one_line, with_overrides
 from ecusim.supervisor import Supervisor
 from ecusim.twin import run_twin
 
@@ -26,14 +26,26 @@ CliError = ConfigError  # a user error: printed as one line, exit status 2
 
 
 def _run_folder(sc: Scenario, out: str | None) -> Path:
+    """Where the run folder goes (nothing is created yet): ``--out`` (anywhere), else
+    ``output_dir/<name>-<time>`` (output_dir was checked to stay under the working directory
+    when the scenario was loaded).  CliError (exit 2) if a file is in the way."""
     if out:
-        return Path(out)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = sc.output_dir / f"{sc.name}-{stamp}"
-    folder, n = base, 1
-    while folder.exists():
-        n += 1
-        folder = base.with_name(f"{base.name}-{n}")
+        folder, what = Path(out), "--out"
+        if folder.exists() and not folder.is_dir():
+            raise CliError(f"--out: {folder} exists and is not a folder")
+    else:
+        what = "output_dir"
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        base = sc.output_dir / f"{sc.name}-{stamp}"
+        folder, n = base, 1
+        while folder.exists() or folder.is_symlink():
+            n += 1
+            folder = base.with_name(f"{base.name}-{n}")
+    for parent in folder.parents:  # the nearest existing ancestor must be a folder
+        if parent.exists():
+            if not parent.is_dir():
+                raise CliError(f"{what}: {parent} is not a folder, cannot create {folder}")
+            break
     return folder
 
 
@@ -68,37 +80,32 @@ def _fault_line(s: dict) -> str:
 
 
 def cmd_twin(args: argparse.Namespace, note: str | None = None) -> int:
-    sc = load_scenario(args.scenario)
-    if args.seed is not None:
-        sc = sc.model_copy(update={"seed": args.seed})
+    """Every input is checked (scenario, DBC, profile, the run folder's place) before the folder
+    is created; a write error is one OutputError line (exit 1) with summary.json complete: false."""
+    sc = with_overrides(load_scenario(args.scenario), seed=args.seed)
     if note:
         print(note, file=sys.stderr)
     try:
         codec = params.load_codec(sc)
-        result = run_twin(sc, codec)
-    except ScenarioError as exc:
+        params.start(sc)  # the leader profile and duration, before anything runs
+    except (ScenarioError, DbcError) as exc:
         raise ScenarioError(f"{args.scenario}: {exc}") from None
     folder = _run_folder(sc, args.out)
+    result = run_twin(sc, codec)
     s = write_run(result, folder, extra={"engine": "twin"})
     if not args.no_figures:
-        from ecusim.figures import write_figures  # noqa: PLC0415 - matplotlib, an optional heavy import
-
-        write_figures(result, folder)
+        write_figures_safely(result, folder, s)
     print(f"run folder: {folder}")
     print(_headline(s))
     return 0
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    sc = load_scenario(args.scenario)
-    if args.seed is not None:
-        sc = sc.model_copy(update={"seed": args.seed})
-    if args.port is not None:
-        sc = sc.model_copy(update={"bus": sc.bus.model_copy(update={"options": {**sc.bus.options, "port": args.port}})})
+    sc = with_overrides(load_scenario(args.scenario), seed=args.seed, port=args.port)
     try:
         codec = params.load_codec(sc)
         params.start(sc)  # validate the leader profile and duration before starting processes
-    except ScenarioError as exc:
+    except (ScenarioError, DbcError) as exc:
         raise ScenarioError(f"{args.scenario}: {exc}") from None
     folder = _run_folder(sc, args.out)
     live = sys.stderr.isatty() and not args.quiet
@@ -193,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         code = exit_status(exc)  # the one place an error becomes an exit status
         if code is None:
             raise
-        print(f"ecu-sim: error: {exc}", file=sys.stderr)
+        print(f"ecu-sim: error: {one_line(str(exc), 1000)}", file=sys.stderr)
         return code
     except KeyboardInterrupt:
         print("ecu-sim: interrupted", file=sys.stderr)

@@ -1,14 +1,27 @@
-"""Per-vehicle and per-link metrics of a run (DESIGN section 8), and the run folder."""
+"""Per-vehicle and per-link metrics of a run (DESIGN section 8), and the run folder.
+
+Write errors (disk full, a file size limit, a read-only folder): every file of the run folder is
+written to a temporary file beside it and moved into place (``os.replace``), so a file is either
+complete or absent, never cut mid-row.  ``summary.json`` is written first with ``complete:
+false``, then the big files, then again with the real ``complete``; a file that cannot be
+written raises one :class:`bus.errors.OutputError` naming it, after ``summary.json`` has been
+rewritten (when at all possible) with ``complete: false`` and ``output_errors``.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
 from collections import Counter
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bus.errors import OutputError
 from bus.protocol import FAULT, MODE_NAMES, NO_STATUS, Mode
 from ecusim.faults import FaultPlan, describe
 from ecusim.result import RunResult
@@ -110,15 +123,110 @@ def trajectory_csv(r: RunResult) -> str:
     return ",".join(TRAJECTORY_COLUMNS) + "\n" + "".join(",".join(row) + "\n" for row in rows)
 
 
+def _reason(exc: BaseException) -> str:
+    return (exc.strerror if isinstance(exc, OSError) and exc.strerror else None) or type(exc).__name__
+
+
+def make_folder(folder: Path) -> None:
+    """Create the run folder (and its parents); OutputError naming it if that fails."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create run folder {folder}: {_reason(exc)}", folder) from None
+
+
+def write_atomic(path: Path, text: str | Callable[[], str]) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``:
+    the file keeps its old content (or stays absent) unless the new one was written completely.
+    OutputError (one line, naming ``path``) on any write error."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        data = text() if callable(text) else text
+        with open(tmp, "w") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise OutputError(f"cannot write {path}: {_reason(exc)}", path) from None
+
+
+def append_lines(path: Path, lines: Iterable[str]) -> None:
+    """Append ``lines`` to ``path`` (e.g. the supervisor's events to events.jsonl) without ever
+    leaving a cut line: the new text is written to a copy, which replaces the file."""
+    old = ""
+    try:
+        if path.is_file():
+            old = path.read_text()
+    except OSError as exc:
+        raise OutputError(f"cannot read {path}: {_reason(exc)}", path) from None
+    write_atomic(path, old + "".join(line if line.endswith("\n") else line + "\n" for line in lines))
+
+
+def write_summary(folder: Path, s: dict) -> None:
+    """summary.json, written atomically (OutputError naming it)."""
+    write_atomic(folder / "summary.json", lambda: json.dumps(s, indent=2) + "\n")
+
+
+def mark_incomplete(folder: Path, s: dict, error: str) -> None:
+    """Best effort after a write error: summary.json with ``complete: false`` and the error
+    added to ``output_errors`` (``s`` is updated too).  Never raises."""
+    s["complete"] = False
+    s.setdefault("output_errors", []).append(error)
+    with contextlib.suppress(OutputError):
+        write_summary(folder, s)
+
+
 def write_run(r: RunResult, folder: Path, extra: dict | None = None) -> dict:
-    """Write scenario.yaml, trajectory.csv, events.jsonl and summary.json into folder."""
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "scenario.yaml").write_text(dump_scenario(r.scenario))
-    (folder / "trajectory.csv").write_text(trajectory_csv(r))
-    encode = json.JSONEncoder().encode
-    (folder / "events.jsonl").write_text("".join(encode(ev) + "\n" for ev in r.events))
+    """Write scenario.yaml, trajectory.csv, events.jsonl and summary.json into folder.
+
+    ``summary.json`` first (``complete: false``), then the other files, each atomically, then
+    ``summary.json`` again (``complete`` true unless ``extra`` says otherwise).  A write error
+    raises one OutputError naming the first file that failed, after every file was tried and
+    summary.json marked incomplete; nothing is left cut mid-row."""
     s = summary(r)
     if extra:
         s.update(extra)
-    (folder / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    s.setdefault("complete", True)
+    make_folder(folder)
+    encode = json.JSONEncoder().encode
+    jobs: list[tuple[str, Callable[[], str]]] = [
+        ("summary.json", lambda: json.dumps({**s, "complete": False}, indent=2) + "\n"),
+        ("scenario.yaml", lambda: dump_scenario(r.scenario)),
+        ("trajectory.csv", lambda: trajectory_csv(r)),
+        ("events.jsonl", lambda: "".join(encode(ev) + "\n" for ev in r.events)),
+    ]
+    failed: list[OutputError] = []
+    for name, text in jobs:
+        try:
+            write_atomic(folder / name, text)
+        except OutputError as exc:
+            failed.append(exc)
+    if failed:
+        s["output_errors"] = [str(exc) for exc in failed[:-1]]
+        mark_incomplete(folder, s, str(failed[-1]))
+        more = f" (and {len(failed) - 1} more file{'s' if len(failed) > 2 else ''})" if len(failed) > 1 else ""
+        raise OutputError(f"{failed[0]}{more}", failed[0].path)
+    write_summary(folder, s)
     return s
+
+
+def write_figures_safely(r: RunResult, folder: Path, s: dict) -> list[Path]:
+    """The PNG figures (ecusim.figures), each moved into ``folder`` only once complete; on a
+    write error summary.json is marked incomplete and OutputError names the figure or folder."""
+    from ecusim.figures import write_figures  # noqa: PLC0415 - matplotlib, an optional heavy import
+
+    tmp = folder / ".figures.tmp"
+    out: list[Path] = []
+    try:
+        for p in write_figures(r, tmp):
+            os.replace(p, folder / p.name)
+            out.append(folder / p.name)
+    except OSError as exc:
+        where = exc.filename if isinstance(exc.filename, str) else f"the figures into {folder}"
+        error = f"cannot write {where}: {_reason(exc)}"
+        mark_incomplete(folder, s, error)
+        raise OutputError(error, folder) from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out

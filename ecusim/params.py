@@ -16,6 +16,8 @@ import numpy as np
 
 from bus import loss
 from bus.codec import Codec
+from bus.dbcgen import build_database
+from bus.errors import DbcError
 from bus.factory import BusSpec
 from bus.timing import Lockstep, Realtime, Timing
 from ecu.controller import ControllerParams, Mode
@@ -116,12 +118,30 @@ def bus_spec(sc: Scenario, host: str | None = None, port: int | None = None) -> 
 
 
 def load_codec(sc: Scenario) -> Codec:
-    """The scenario's DBC, which must define every follower's messages."""
+    """The scenario's DBC, which must define every follower's messages: each message the run
+    sends (``bus.dbcgen`` for the scenario's followers) with its ID, length and signal layout."""
     codec = Codec.load(sc.dbc)
     if codec.followers < sc.platoon.followers:
         raise ScenarioError(f"platoon.followers: {sc.platoon.followers} followers, but {sc.dbc} "
                             f"defines fewer (regenerate it with `ecu-sim dbc --followers N`)")
+    check_dbc(codec, sc.platoon.followers, sc.dbc)
     return codec
+
+
+def check_dbc(codec: Codec, followers: int, path: Path | str = "the DBC") -> None:
+    """DbcError unless the DBC has every message of the platoon's protocol as ``bus.dbcgen``
+    builds it (a truncated or edited file would otherwise fail mid-run, after the run folder)."""
+    have = {m.name: m for m in codec.db.messages}
+    for ref in build_database(followers).messages:
+        m = have.get(ref.name)
+        if m is None:
+            raise DbcError(f"dbc: {path} has no message {ref.name} (truncated? regenerate it with `ecu-sim dbc`)")
+        layout = [(s.name, s.start, s.length, s.byte_order, s.is_signed) for s in m.signals]
+        want = [(s.name, s.start, s.length, s.byte_order, s.is_signed) for s in ref.signals]
+        if (m.frame_id, m.length, m.is_extended_frame) != (ref.frame_id, ref.length, ref.is_extended_frame) \
+                or sorted(layout) != sorted(want):
+            raise DbcError(f"dbc: {path}: message {ref.name} differs from the platoon protocol "
+                           f"(ID, length or signals; regenerate it with `ecu-sim dbc`)")
 
 
 @dataclass(frozen=True)
@@ -149,6 +169,8 @@ def start(sc: Scenario) -> Start:
     if abs(profile.dt - sc.dt) > 1e-9:
         raise ScenarioError(f"dt: {sc.dt} s differs from the leader profile's step {profile.dt} s")
     steps = sc.steps(profile.duration)
+    if steps < 1:
+        raise ScenarioError(f"duration: {sc.duration} s is less than one step (dt = {sc.dt} s)")
     if steps > len(profile.v) - 1:
         raise ScenarioError(
             f"duration: {sc.duration} s is longer than the leader profile ({profile.duration} s)"

@@ -4,6 +4,15 @@ A scenario is a YAML file (see ``scenarios/ngsim.yaml``).  :func:`load_scenario`
 returns a frozen :class:`Scenario` or raises :class:`ScenarioError` with one
 line that names the file and the offending key.  Relative paths in a scenario
 (leader profile, DBC) are resolved against the scenario file's folder.
+
+Hostile input (issue 11): every number is finite and in the physical range written next to
+its field below (the constants' comments say why); the file is at most
+:data:`MAX_SCENARIO_BYTES`, its YAML at most :data:`MAX_YAML_DEPTH` deep and
+:data:`MAX_YAML_NODES` nodes *after* alias expansion (counted on the event stream before
+anything is built, so an alias bomb is refused in microseconds); lists, strings and
+``bus.options`` are bounded; ``name`` is a plain file name and ``output_dir`` stays under the
+working directory.  Whatever the input, the loader returns a :class:`Scenario` or raises one
+:class:`ScenarioError` whose message is one printable line.
 """
 
 from __future__ import annotations
@@ -15,31 +24,117 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Self
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator, model_validator
 
 from bus.errors import ConfigError
 from bus.protocol import FAULT_KINDS, FRAME_FAULT_MESSAGES, MAX_FOLLOWERS
+
+#: at most one error line this long (a 100k-character key or value is cut, control characters escaped)
+MAX_MESSAGE = 300
+
+
+def one_line(text: str, limit: int = MAX_MESSAGE) -> str:
+    """``text`` as one printable line of at most ``limit`` characters (control characters escaped)."""
+    out = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
+    return out if len(out) <= limit else out[:limit - 3] + "..."
 
 
 class ScenarioError(ConfigError):
     """A scenario that cannot be run; the message is one line naming the key or file."""
 
+    def __init__(self, message: object = "") -> None:
+        super().__init__(one_line(str(message)))
+
+
+# ---- limits and physical ranges (README "Scenarios"); each with the reason for it ----------------
+
+#: a scenario file is a page of YAML; 1 MiB leaves room for long fault lists and comments
+MAX_SCENARIO_BYTES = 1 << 20
+#: the schema is 4 levels deep; 32 leaves room for anchors and flow style, and keeps the
+#: (recursive) YAML composer far from Python's recursion limit
+MAX_YAML_DEPTH = 32
+#: nodes of the document after alias expansion: a full scenario has ~200; 20,000 is a fault
+#: list at its bound with every field, and refuses a billion-laughs bomb before it is built
+MAX_YAML_NODES = 20_000
+#: a run of at most a day of simulated time (the NGSIM profile is 240 s)
+MAX_DURATION_S = 86_400.0
+#: the control period: above 1 ms (a CAN frame takes ~0.25 ms; smaller steps only multiply
+#: frames) and at most 1 s (the controller's discretisation assumes a fast loop)
+MIN_DT_S, MAX_DT_S = 0.001, 1.0
+#: road-vehicle speeds: 0 .. 70 m/s (252 km/h)
+MAX_SPEED_MPS = 70.0
+#: a passenger car to a long truck
+MIN_VEHICLE_LENGTH_M, MAX_VEHICLE_LENGTH_M = 1.0, 30.0
+#: an initial spacing of at most 1 km (V2V range is 2 km at most, see MAX_RANGE_M)
+MAX_SPACING_M = 1000.0
+#: time headway: 0.1 s (automated platoons) .. 5 s (cautious human driving)
+MIN_HEADWAY_S, MAX_HEADWAY_S = 0.1, 5.0
+#: standstill distance: 0 .. 50 m
+MAX_STANDSTILL_M = 50.0
+#: the PD cut-off w (rad/s): 0.01 .. 10; w^2 e must stay a sane acceleration (a huge w gives NaN)
+MIN_W, MAX_W = 0.01, 10.0
+#: V2V radio range: 1 m .. 2 km (DSRC/C-V2X reach ~1 km)
+MIN_RANGE_M, MAX_RANGE_M = 1.0, 2000.0
+#: the channel's seed: numpy's SeedSequence takes any non-negative int; 32 bits is every seed anyone types
+MAX_SEED = 2**32 - 1
+#: steps of a run at most: a day at 1 ms
+MAX_STEPS = int(MAX_DURATION_S / MIN_DT_S)
+#: list lengths: faults and outages (each is checked against every other fault: quadratic work)
+MAX_FAULTS, MAX_OUTAGES = 256, 1024
+#: braking 0 .. 10 m/s^2 (1 g), jerk 0 .. 100 m/s^3, hold and sensor timeouts at most a minute
+MAX_DECEL_MPS2, MAX_JERK_MPS3, MAX_TIMEOUT_S = 10.0, 100.0, 60.0
+#: a V2V delay of at most 10 s; a babbling node of at most 100,000 frames/s (the bus carries ~3,800)
+MAX_DELAY_S, MAX_RATE_HZ = 10.0, 100_000.0
+#: radar noise: sigma at most 100 m on the range and 50 m/s on the range rate
+MAX_SIGMA_RANGE_M, MAX_SIGMA_RATE_MPS = 100.0, 50.0
+#: real time at most 100x faster than the wall clock (a period of 1 ms at T = 0.1 s)
+MAX_SPEEDUP = 100.0
+#: ``name``: a plain file name (it names the run folder)
+NAME_RE = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}$"
+#: a python-can interface name (socketcan, socketcand, virtual, pcan, udp_multicast, ...)
+INTERFACE_RE = r"^[A-Za-z][A-Za-z0-9_]{0,31}$"
+#: a bus channel: vcan0, can0, PCAN_USBBUS1, /dev/ttyACM0@115200, 239.74.163.2 -- no spaces, no '<'/'>'
+CHANNEL_RE = r"^[A-Za-z0-9_][A-Za-z0-9_.:@/,+-]{0,63}$"
+#: bus.options: at most 32 keyword arguments named like Python identifiers, scalar values, strings <= 256
+MAX_OPTIONS, OPTION_KEY_RE, MAX_OPTION_STR = 32, r"^[A-Za-z_][A-Za-z0-9_]{0,63}$", 256
+#: a file path in a scenario (no NUL, no control characters)
+MAX_PATH = 4096
+#: files a scenario names: a profile of a day at 10 Hz is ~30 MB; a trace; the DBC (~100 kB for 63 followers)
+MAX_PROFILE_BYTES, MAX_TRACE_BYTES, MAX_DBC_BYTES = 64 << 20, 64 << 20, 16 << 20
+
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # no inf or nan anywhere; strings are bounded where they are declared
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
-PosFloat = Annotated[float, Field(gt=0)]
-Prob = Annotated[float, Field(ge=0, le=1)]
+def _check_path(p: Path) -> Path:
+    text = str(p)
+    if len(text) > MAX_PATH or not text or any(not c.isprintable() for c in text):
+        raise ValueError(f"not a usable path (empty, over {MAX_PATH} characters or with control characters)")
+    return p
+
+
+def _fin(lo: float | None = None, hi: float | None = None, *, gt: float | None = None) -> Any:
+    return Field(ge=lo, le=hi, gt=gt, allow_inf_nan=False)
+
+
+PosFloat = Annotated[float, _fin(gt=0)]
+Prob = Annotated[float, _fin(0, 1)]
+Speed = Annotated[float, _fin(0, MAX_SPEED_MPS)]
+Seconds = Annotated[float, _fin(0, MAX_DURATION_S)]
+PosSeconds = Annotated[float, _fin(hi=MAX_DURATION_S, gt=0)]
+StepIndex = Annotated[int, Field(ge=0, le=MAX_STEPS)]
+Seed = Annotated[int, Field(ge=0, le=MAX_SEED)]
 
 
 class PlatoonConfig(_Strict):
     followers: Annotated[int, Field(ge=1, le=MAX_FOLLOWERS)] = 9
-    vehicle_length: PosFloat = 5.0
+    vehicle_length: Annotated[float, _fin(MIN_VEHICLE_LENGTH_M, MAX_VEHICLE_LENGTH_M)] = 5.0
     #: initial speed of every vehicle, m/s; null = the leader profile's first speed
-    initial_speed: Annotated[float, Field(ge=0)] | None = None
+    initial_speed: Speed | None = None
     #: initial x_{i-1} - x_i, m; null = h_d v0 + L (equilibrium, zero spacing error)
-    initial_spacing: PosFloat | None = None
+    initial_spacing: Annotated[float, _fin(hi=MAX_SPACING_M, gt=0)] | None = None
 
 
 class LeadInConfig(_Strict):
@@ -47,8 +142,8 @@ class LeadInConfig(_Strict):
     from ``from_speed`` to the profile's first speed over ``duration`` s (raised cosine), so the
     platoon can start at the paper's 25 m/s (section V.A) while the recorded data stay unchanged."""
 
-    from_speed: Annotated[float, Field(ge=0)]
-    duration: PosFloat
+    from_speed: Speed
+    duration: Annotated[float, _fin(hi=3600.0, gt=0)]  # at most an hour of synthetic data
 
 
 class LeaderConfig(_Strict):
@@ -56,21 +151,23 @@ class LeaderConfig(_Strict):
     #: null = none: the run starts with the profile's first sample
     lead_in: LeadInConfig | None = None
 
+    _path = field_validator("profile")(_check_path)
+
 
 class WConfig(_Strict):
     """PD cut-off frequency w_K per mode (Table 1)."""
 
-    CACC1: PosFloat = 0.8
-    CACC2: PosFloat = 0.8
-    CACC3: PosFloat = 0.9
-    ACC: PosFloat = 1.45
+    CACC1: Annotated[float, _fin(MIN_W, MAX_W)] = 0.8
+    CACC2: Annotated[float, _fin(MIN_W, MAX_W)] = 0.8
+    CACC3: Annotated[float, _fin(MIN_W, MAX_W)] = 0.9
+    ACC: Annotated[float, _fin(MIN_W, MAX_W)] = 1.45
 
 
 class ControllerConfig(_Strict):
     policy: Literal["dift", "fift"] = "dift"
     discretisation: Literal["exact", "literal"] = "exact"
-    h_d: PosFloat = 1.0
-    L: Annotated[float, Field(ge=0)] = 5.0
+    h_d: Annotated[float, _fin(MIN_HEADWAY_S, MAX_HEADWAY_S)] = 1.0
+    L: Annotated[float, _fin(0, MAX_STANDSTILL_M)] = 5.0
     w: WConfig = WConfig()
 
 
@@ -88,10 +185,10 @@ class DistanceLoss(_Strict):
     """Nakagami-m PDR P(d) with ambient interference (DESIGN section 6)."""
 
     model: Literal["distance"]
-    range_m: PosFloat
+    range_m: Annotated[float, _fin(MIN_RANGE_M, MAX_RANGE_M)]
     m: Annotated[int, Field(ge=1, le=10)] = 3
     interference: Prob = 0.0
-    interference_range_m: PosFloat | None = None
+    interference_range_m: Annotated[float, _fin(MIN_RANGE_M, MAX_RANGE_M)] | None = None
 
 
 class GilbertElliottLoss(_Strict):
@@ -110,6 +207,8 @@ class TraceLoss(_Strict):
     path: Path
     default: bool = True
 
+    _path = field_validator("path")(_check_path)
+
 
 LossConfig = Annotated[
     PerfectLoss | BernoulliLoss | DistanceLoss | GilbertElliottLoss | TraceLoss,
@@ -123,33 +222,56 @@ class OutageConfig(_Strict):
     src/dst null = any: no src and no dst is an all-link blackout.
     """
 
-    start: Annotated[float, Field(ge=0)]
-    duration: PosFloat
-    src: Annotated[int, Field(ge=0)] | None = None
-    dst: Annotated[int, Field(ge=1)] | None = None
+    start: Seconds
+    duration: PosSeconds
+    src: Annotated[int, Field(ge=0, le=MAX_FOLLOWERS)] | None = None
+    dst: Annotated[int, Field(ge=1, le=MAX_FOLLOWERS)] | None = None
 
 
 class ChannelConfig(_Strict):
     loss: LossConfig = PerfectLoss(model="perfect")
-    outages: tuple[OutageConfig, ...] = ()
+    outages: Annotated[tuple[OutageConfig, ...], Field(max_length=MAX_OUTAGES)] = ()
+
+
+OptionValue = Annotated[str, Field(max_length=MAX_OPTION_STR)] | bool | int | Annotated[float, _fin()]
 
 
 class BusConfig(_Strict):
     """Which python-can bus the nodes open (the bus factory reads this)."""
 
-    interface: str = "hub"
-    channel: str | None = None
-    options: dict[str, Any] = Field(default_factory=dict)
+    interface: Annotated[str, Field(pattern=INTERFACE_RE)] = "hub"
+    channel: Annotated[str, Field(pattern=CHANNEL_RE)] | None = None
+    #: the interface's keyword arguments: scalars only (str, int, float, bool), at most 32
+    options: Annotated[dict[Annotated[str, Field(pattern=OPTION_KEY_RE)], OptionValue],
+                       Field(max_length=MAX_OPTIONS)] = Field(default_factory=dict)
+
+    @field_validator("options", mode="before")
+    @classmethod
+    def _scalars(cls, options: Any) -> Any:
+        if isinstance(options, dict):
+            for key, value in options.items():
+                if not isinstance(value, (str, int, float, bool)):
+                    raise ValueError(f"{one_line(str(key), 40)}: an option is a string, number or boolean, "
+                                     f"not {type(value).__name__}")
+        return options
+
+    @field_validator("options")
+    @classmethod
+    def _port(cls, options: dict[str, Any]) -> dict[str, Any]:
+        port = options.get("port")
+        if port is not None and (isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535):
+            raise ValueError(f"port: {port!r} is not a TCP port 0..65535")
+        return options
 
 
 class _Fault(_Strict):
     """When a fault acts: ``start`` (s) or ``at_step``; ``duration`` (s) or ``steps``; no duration =
     until the end of the run."""
 
-    start: Annotated[float, Field(ge=0)] | None = None
-    at_step: Annotated[int, Field(ge=0)] | None = None
-    duration: PosFloat | None = None
-    steps: Annotated[int, Field(ge=1)] | None = None
+    start: Seconds | None = None
+    at_step: StepIndex | None = None
+    duration: PosSeconds | None = None
+    steps: Annotated[int, Field(ge=1, le=MAX_STEPS)] | None = None
 
     #: kinds whose duration is required (a window) or forbidden (permanent)
     _needs_duration: ClassVar[bool | None] = None
@@ -187,14 +309,15 @@ class _Fault(_Strict):
         return k0, None
 
 
-Vehicle = Annotated[int, Field(ge=1)]
+Vehicle = Annotated[int, Field(ge=1, le=MAX_FOLLOWERS)]
+Src = Annotated[int, Field(ge=0, le=MAX_FOLLOWERS)]
 
 
 class LinkDown(_Fault):
     """One V2V link src -> dst delivers nothing."""
 
     kind: Literal["link_down"]
-    src: Annotated[int, Field(ge=0)]
+    src: Src
     dst: Vehicle
 
 
@@ -213,7 +336,7 @@ class BurstLoss(_Fault):
     p_bad_to_good: Prob = 0.2
     loss_good: Prob = 0.0
     loss_bad: Prob = 1.0
-    src: Annotated[int, Field(ge=0)] | None = None
+    src: Src | None = None
     dst: Vehicle | None = None
 
 
@@ -221,7 +344,7 @@ class V2VDelay(_Fault):
     """Real time only: the channel forwards every delivered BSM ``delay`` s late."""
 
     kind: Literal["v2v_delay"]
-    delay: PosFloat
+    delay: Annotated[float, _fin(hi=MAX_DELAY_S, gt=0)]
 
 
 class EcuCrash(_Fault):
@@ -254,7 +377,7 @@ class FrameCorrupt(_Fault):
     frame; with more, some corrupted frames would pass as valid."""
 
     kind: Literal["frame_corrupt"]
-    message: str
+    message: Annotated[str, Field(max_length=64)]
     bits: Annotated[int, Field(ge=1, le=3)] = 1
 
 
@@ -262,7 +385,7 @@ class FrameDrop(_Fault):
     """Frames of ``message`` never reach the bus."""
 
     kind: Literal["frame_drop"]
-    message: str
+    message: Annotated[str, Field(max_length=64)]
 
 
 class BabblingNode(_Fault):
@@ -271,7 +394,7 @@ class BabblingNode(_Fault):
 
     kind: Literal["babbling_node"]
     frame_id: Annotated[int, Field(ge=0, le=0x7FF)] = 0x000
-    rate_hz: PosFloat | None = None
+    rate_hz: Annotated[float, _fin(hi=MAX_RATE_HZ, gt=0)] | None = None
     _needs_duration: ClassVar[bool | None] = True
 
 
@@ -279,7 +402,7 @@ class NodeBusOff(_Fault):
     """``node`` (ecuN or channel) loses its bus connection for the duration, then reconnects."""
 
     kind: Literal["node_bus_off"]
-    node: str
+    node: Annotated[str, Field(max_length=64)]
     _needs_duration: ClassVar[bool | None] = True
 
 
@@ -295,8 +418,8 @@ class RadarNoise(_Fault):
 
     kind: Literal["radar_noise"]
     vehicle: Vehicle
-    sigma_range: Annotated[float, Field(ge=0)] = 0.5
-    sigma_rate: Annotated[float, Field(ge=0)] = 0.1
+    sigma_range: Annotated[float, _fin(0, MAX_SIGMA_RANGE_M)] = 0.5
+    sigma_rate: Annotated[float, _fin(0, MAX_SIGMA_RATE_MPS)] = 0.1
 
 
 FaultConfig = Annotated[
@@ -318,9 +441,9 @@ class PlantFailSafe(_Strict):
     """The plant's fallback when a follower's command is missing: hold the last command for
     ``hold_s``, then ramp (``jerk``) to ``decel`` and brake to standstill."""
 
-    hold_s: Annotated[float, Field(ge=0)] = 0.3
-    decel: PosFloat = 2.0
-    jerk: PosFloat = 2.5
+    hold_s: Annotated[float, _fin(0, MAX_TIMEOUT_S)] = 0.3
+    decel: Annotated[float, _fin(hi=MAX_DECEL_MPS2, gt=0)] = 2.0
+    jerk: Annotated[float, _fin(hi=MAX_JERK_MPS3, gt=0)] = 2.5
 
 
 class EcuFailSafe(_Strict):
@@ -328,9 +451,9 @@ class EcuFailSafe(_Strict):
     goes to FAULT and ramps (``max_jerk``) to ``decel``; after a restart or whenever its
     commands were not applied it ramps from the applied acceleration at ``max_jerk``."""
 
-    sensor_timeout_s: Annotated[float, Field(ge=0)] = 0.5
-    decel: PosFloat = 2.0
-    max_jerk: PosFloat = 2.5
+    sensor_timeout_s: Annotated[float, _fin(0, MAX_TIMEOUT_S)] = 0.5
+    decel: Annotated[float, _fin(hi=MAX_DECEL_MPS2, gt=0)] = 2.0
+    max_jerk: Annotated[float, _fin(hi=MAX_JERK_MPS3, gt=0)] = 2.5
 
 
 class FailSafeConfig(_Strict):
@@ -340,25 +463,29 @@ class FailSafeConfig(_Strict):
 
 class TimingConfig(_Strict):
     mode: Literal["lockstep", "realtime"] = "lockstep"
-    speedup: PosFloat = 1.0
+    speedup: Annotated[float, _fin(hi=MAX_SPEEDUP, gt=0)] = 1.0
 
 
 class Scenario(_Strict):
-    name: str = "scenario"
-    seed: int = 0
-    dt: PosFloat = 0.1
+    #: a plain name (letters, digits, -, _, ., no leading dot): it names the run folder
+    name: Annotated[str, Field(max_length=64, pattern=NAME_RE)] = "scenario"
+    seed: Seed = 0
+    dt: Annotated[float, _fin(MIN_DT_S, MAX_DT_S)] = 0.1
     #: simulated seconds; null = the whole leader profile
-    duration: PosFloat | None = None
+    duration: PosSeconds | None = None
     platoon: PlatoonConfig = PlatoonConfig()
     leader: LeaderConfig = LeaderConfig()
     controller: ControllerConfig = ControllerConfig()
     channel: ChannelConfig = ChannelConfig()
     bus: BusConfig = BusConfig()
     timing: TimingConfig = TimingConfig()
-    faults: tuple[FaultConfig, ...] = ()
+    faults: Annotated[tuple[FaultConfig, ...], Field(max_length=MAX_FAULTS)] = ()
     failsafe: FailSafeConfig = FailSafeConfig()
     dbc: Path = Path("../dbc/platoon.dbc")
+    #: relative to the working directory, and must stay under it (an explicit --out may go anywhere)
     output_dir: Path = Path("runs")
+
+    _paths = field_validator("dbc", "output_dir")(_check_path)
 
     @model_validator(mode="after")
     def _links_exist(self) -> Scenario:
@@ -455,12 +582,21 @@ def check_overlaps(faults: Iterable[FaultConfig], dt: float, first_new: int | No
                                  f"{'end' if a1 == float('inf') else int(a1)}); one process fault at a time")
 
 
+def _loc_part(p: Any) -> str:
+    text = one_line(str(p), 40)
+    return text
+
+
 def _format_error(exc: ValidationError) -> str:
     err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in _UNION_TAGS))
+    loc = ".".join(_loc_part(p) for p in err["loc"] if not (isinstance(p, str) and p in _UNION_TAGS))
     msg = err["msg"]
     if err["type"] == "extra_forbidden":
         msg = "unknown key"
+    elif err["type"] == "string_pattern_mismatch" and loc == "name":
+        msg = "must be a plain name: letters, digits, '-', '_', '.', no leading dot, at most 64 characters"
+    elif err["type"] == "finite_number":
+        msg = "Input should be a finite number"
     if msg.startswith("Value error, "):
         msg = msg[len("Value error, "):]
         if not loc and ":" in msg:
@@ -471,6 +607,25 @@ def _format_error(exc: ValidationError) -> str:
 _UNION_TAGS = {"perfect", "bernoulli", "distance", "gilbert_elliott", "trace", *FAULT_KINDS}
 
 
+def _under(path: Path, root: Path) -> bool:
+    try:
+        path.relative_to(root)
+        return True
+    except ValueError:
+        return False
+
+
+def check_output_dir(output_dir: Path, cwd: Path | None = None) -> None:
+    """A scenario's ``output_dir`` must stay under the working directory once resolved (no absolute
+    path elsewhere, no ``..`` or symlink out of it): a scenario from somewhere else must not write
+    anywhere else.  ``--out`` on the command line may go anywhere."""
+    root = (cwd or Path.cwd()).resolve()
+    target = (root / output_dir).resolve()
+    if not _under(target, root):
+        raise ValueError(f"output_dir: {output_dir} is outside the working directory {root} "
+                         f"(use --out to write elsewhere)")
+
+
 def parse_scenario(data: Any, base_dir: Path, source: str = "<scenario>") -> Scenario:
     """Validate a mapping (already read from YAML) and resolve its paths against base_dir."""
     if not isinstance(data, dict):
@@ -479,35 +634,122 @@ def parse_scenario(data: Any, base_dir: Path, source: str = "<scenario>") -> Sce
         sc = Scenario.model_validate(data)
     except ValidationError as exc:
         raise ScenarioError(f"{source}: {_format_error(exc)}") from None
+    except (RecursionError, OverflowError, MemoryError) as exc:  # defence in depth: the YAML is bounded
+        raise ScenarioError(f"{source}: cannot validate the scenario ({type(exc).__name__})") from None
+    try:
+        check_output_dir(sc.output_dir)
+    except (ValueError, OSError) as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
     update: dict[str, Any] = {
         "leader": sc.leader.model_copy(update={"profile": (base_dir / sc.leader.profile).resolve()}),
         "dbc": (base_dir / sc.dbc).resolve(),
     }
-    files = [("leader.profile", update["leader"].profile), ("dbc", update["dbc"])]
+    files = [("leader.profile", update["leader"].profile, MAX_PROFILE_BYTES), ("dbc", update["dbc"], MAX_DBC_BYTES)]
     if isinstance(sc.channel.loss, TraceLoss):
         trace = sc.channel.loss.model_copy(update={"path": (base_dir / sc.channel.loss.path).resolve()})
         update["channel"] = sc.channel.model_copy(update={"loss": trace})
-        files.append(("channel.loss.path", trace.path))
+        files.append(("channel.loss.path", trace.path, MAX_TRACE_BYTES))
     sc = sc.model_copy(update=update)
-    for key, path in files:
+    for key, path, limit in files:
         if not path.is_file():
             raise ScenarioError(f"{source}: {key}: file not found: {path}")
+        try:
+            size = path.stat().st_size
+        except OSError as exc:
+            raise ScenarioError(f"{source}: {key}: cannot read {path} ({exc.strerror})") from None
+        if size > limit:
+            raise ScenarioError(f"{source}: {key}: {path} is {size} bytes, more than the limit of {limit}")
     return sc
+
+
+def check_yaml_shape(text: str) -> str | None:
+    """Why the YAML document is refused before it is built, or None: deeper than
+    :data:`MAX_YAML_DEPTH` or more than :data:`MAX_YAML_NODES` nodes once every alias is expanded.
+
+    Counted on the parser's event stream (no recursion, nothing built): an anchored node's
+    expanded size is remembered, an alias adds it again, so a 1 KB billion-laughs document is
+    refused after a few hundred events."""
+    sizes: dict[str, int] = {}
+    stack: list[list[Any]] = [[0, None]]  # per open collection: [nodes so far, anchor]
+    total = 0
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    for ev in yaml.parse(text, Loader=loader):
+        if isinstance(ev, yaml.ScalarEvent):
+            n = 1
+        elif isinstance(ev, yaml.AliasEvent):
+            if any(level[1] == ev.anchor for level in stack):
+                return f"alias *{one_line(str(ev.anchor), 40)} refers to a node that contains it (a cycle)"
+            n = sizes.get(ev.anchor or "", 1)
+        elif isinstance(ev, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+            stack.append([1, ev.anchor])
+            if len(stack) - 1 > MAX_YAML_DEPTH:
+                return f"nested deeper than {MAX_YAML_DEPTH} levels"
+            continue
+        elif isinstance(ev, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            n, anchor = stack.pop()
+            if anchor is not None:
+                sizes[anchor] = n
+            stack[-1][0] += n
+            continue
+        else:
+            continue
+        if isinstance(ev, yaml.ScalarEvent) and ev.anchor is not None:
+            sizes[ev.anchor] = 1
+        stack[-1][0] += n
+        total = sum(level[0] for level in stack)
+        if total > MAX_YAML_NODES:
+            return f"more than {MAX_YAML_NODES} YAML nodes once aliases are expanded (an alias bomb?)"
+    return None
+
+
+def read_yaml(path: Path) -> Any:
+    """The YAML document of a scenario file, within the file-size, depth and node limits;
+    ScenarioError (one line) for anything else."""
+    try:
+        with path.open("rb") as f:
+            raw = f.read(MAX_SCENARIO_BYTES + 1)
+    except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
+        why = getattr(exc, "strerror", None) or str(exc)
+        raise ScenarioError(f"{path}: cannot read scenario ({why})") from None
+    if len(raw) > MAX_SCENARIO_BYTES:
+        raise ScenarioError(f"{path}: scenario file is larger than {MAX_SCENARIO_BYTES} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    try:
+        why = check_yaml_shape(text)
+        if why is not None:
+            raise ScenarioError(f"{path}: {why}")
+        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None)
+        raise ScenarioError(f"{path}: not valid YAML{where}" + (f" ({problem})" if problem else "")) from None
+    except (ValueError, TypeError, OverflowError, RecursionError, MemoryError) as exc:
+        # e.g. an integer of more than 4300 digits, a timestamp out of range
+        raise ScenarioError(f"{path}: not valid YAML ({type(exc).__name__}: {exc})") from None
 
 
 def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
+    return parse_scenario(read_yaml(path), path.parent, str(path))
+
+
+def with_overrides(sc: Scenario, *, seed: int | None = None, port: int | None = None) -> Scenario:
+    """The scenario with a command line's ``--seed`` / ``--port``, validated like the file's keys."""
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ScenarioError(f"{path}: not valid YAML{where}") from None
-    return parse_scenario(data, path.parent, str(path))
+        if seed is not None:
+            seed = TypeAdapter(Seed).validate_python(seed)
+            sc = sc.model_copy(update={"seed": seed})
+        if port is not None:
+            bus = BusConfig.model_validate({**sc.bus.model_dump(), "options": {**sc.bus.options, "port": port}})
+            sc = sc.model_copy(update={"bus": bus})
+    except ValidationError as exc:
+        what = "--seed" if port is None else "--port"
+        raise ScenarioError(f"{what}: {_format_error(exc).split(': ', 1)[-1]}") from None
+    return sc
 
 
 def dump_scenario(sc: Scenario) -> str:

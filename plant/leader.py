@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +14,14 @@ from bus.errors import ConfigError
 
 class ProfileError(ConfigError, ValueError):
     """The leader profile file is missing or malformed."""
+
+
+#: a profile of a day at 10 Hz is ~30 MB; anything larger is not a speed profile
+MAX_PROFILE_BYTES = 64 << 20
+#: samples at most: a day at 10 Hz (the NGSIM profile has 2,401)
+MAX_SAMPLES = 1_000_000
+#: road-vehicle speeds, m/s (the scenario's bound on every speed, README "Scenarios")
+MAX_SPEED_MPS = 70.0
 
 
 @dataclass(frozen=True)
@@ -37,10 +46,29 @@ class LeaderProfile:
     def load(cls, path: str | Path) -> LeaderProfile:
         path = Path(path)
         try:
-            with path.open(newline="") as f:
-                rows = list(csv.DictReader(f))
-        except OSError as exc:
-            raise ProfileError(f"{path}: cannot read leader profile ({exc.strerror})") from None
+            with path.open("rb") as fb:
+                raw = fb.read(MAX_PROFILE_BYTES + 1)
+        except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
+            why = getattr(exc, "strerror", None) or exc
+            raise ProfileError(f"{path}: cannot read leader profile ({why})") from None
+        if len(raw) > MAX_PROFILE_BYTES:
+            raise ProfileError(f"{path}: leader profile is larger than {MAX_PROFILE_BYTES} bytes")
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ProfileError(f"{path}: leader profile is not UTF-8 text (byte {exc.start}): not a CSV file") from None
+        if "\0" in text:
+            raise ProfileError(f"{path}: leader profile contains NUL bytes: not a CSV file")
+        try:
+            reader = csv.DictReader(io.StringIO(text, newline=""))
+            rows = []
+            for r in reader:
+                rows.append(r)
+                if len(rows) > MAX_SAMPLES:
+                    raise ProfileError(f"{path}: leader profile has more than {MAX_SAMPLES} samples")
+        except csv.Error as exc:
+            raise ProfileError(f"{path}: leader profile is not a valid CSV file (line {reader.line_num}: "
+                               f"{' '.join(str(exc).split())[:80]})") from None
         if not rows or not {"t_s", "x_m", "v_mps"} <= set(rows[0]):
             raise ProfileError(f"{path}: leader profile needs columns t_s, x_m, v_mps")
         try:
@@ -51,12 +79,14 @@ class LeaderProfile:
             raise ProfileError(f"{path}: leader profile has a non-numeric value") from None
         if len(t) < 2:
             raise ProfileError(f"{path}: leader profile needs at least 2 samples")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(x))):
+            raise ProfileError(f"{path}: leader profile times and positions must be finite")
         steps = np.diff(t)
         dt = float(np.median(steps))
-        if dt <= 0 or np.max(np.abs(steps - dt)) > 1e-6:
+        if not dt > 0 or np.max(np.abs(steps - dt)) > 1e-6:
             raise ProfileError(f"{path}: leader profile must be sampled at a fixed step")
-        if not np.all(np.isfinite(v)) or np.any(v < 0):
-            raise ProfileError(f"{path}: leader speeds must be finite and >= 0")
+        if not np.all(np.isfinite(v)) or np.any(v < 0) or np.any(v > MAX_SPEED_MPS):
+            raise ProfileError(f"{path}: leader speeds must be finite and in 0..{MAX_SPEED_MPS:g} m/s")
         return cls(t=t, x=x - x[0], v=v, dt=round(dt, 9))
 
     @property

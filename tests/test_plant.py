@@ -70,7 +70,7 @@ def test_plant_advances_followers_with_their_commands():
     ("t_s,x_m,v_mps\n0,0,1\n0.1,0,x\n", "non-numeric"),
     ("t_s,x_m,v_mps\n0,0,1\n0.1,0,1\n0.3,0,1\n", "fixed step"),
     ("t_s,x_m,v_mps\n0,0,1\n", "at least 2 samples"),
-    ("t_s,x_m,v_mps\n0,0,1\n0.1,0,-1\n", ">= 0"),
+    ("t_s,x_m,v_mps\n0,0,1\n0.1,0,-1\n", "finite and in 0..70"),
 ])
 def test_bad_profiles(tmp_path, text, msg):
     f = tmp_path / "p.csv"

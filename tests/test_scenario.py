@@ -50,7 +50,7 @@ _DELETE = object()
 BAD = [
     ({"platoon.colour": "red"}, "platoon.colour: unknown key"),
     ({"controller.h_d": "fast"}, "controller.h_d: Input should be a valid number"),
-    ({"controller.h_d": -1.0}, "controller.h_d: Input should be greater than 0"),
+    ({"controller.h_d": -1.0}, "controller.h_d: Input should be greater than or equal to 0.1"),
     ({"platoon.followers": 100}, "platoon.followers: Input should be less than or equal to 63"),
     ({"controller.policy": "mpc"}, "controller.policy: Input should be 'dift' or 'fift'"),
     ({"channel.loss": {"model": "bernoulli", "loss_1hop": 1.5}}, "channel.loss.loss_1hop: Input should be less than or equal to 1"),
@@ -91,7 +91,7 @@ def test_cli_bad_scenario_one_line_exit_2(tmp_path):
     assert proc.stdout == ""
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr
-    assert "controller.w.ACC: Input should be greater than 0" in lines[0]
+    assert "controller.w.ACC: Input should be greater than or equal to 0.01" in lines[0]
 
 
 def test_cli_duration_longer_than_profile(tmp_path):
