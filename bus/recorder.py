@@ -13,11 +13,18 @@ without flushing, 5.2 us/frame with a flush per frame (one ``write(2)`` each),
 so the flush costs about 2 us a frame -- under 1 % of a core at a saturated
 500 kbit/s bus (~3,800 frames/s).  The data reaches the kernel, not the disk:
 it survives a process crash, not a power cut (no fsync).
+
+Write errors (disk full, a file size limit, a read-only file system): the recorder stops at
+the first frame it cannot write with one :class:`bus.errors.OutputError` line naming the file
+and the frames kept; the log keeps every complete line written before (a line the kernel took
+only in part is cut off), so it stays readable by ``can.LogReader`` up to its last frame.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import threading
 import time
 from pathlib import Path
@@ -38,6 +45,7 @@ from bus.cli_common import (
     report_error,
     shutdown_quietly,
 )
+from bus.errors import OutputError
 
 TOOL = "record"
 
@@ -57,16 +65,40 @@ class Recorder:
         self.bus = bus
         self.path = Path(path)
         self.channel = channel
-        self.writer = can.CanutilsLogWriter(str(self.path), channel=channel, append=append)
+        try:
+            self.writer = can.CanutilsLogWriter(str(self.path), channel=channel, append=append)
+        except (OSError, ValueError) as exc:
+            raise OutputError(f"cannot write {self.path}: {_reason(exc)}", self.path) from None
         self.frames = 0
         self.stop_reason: str | None = None
+        #: the write error that stopped the recorder (every later write raises it again)
+        self.error: OutputError | None = None
 
     def write(self, msg: can.Message) -> None:
+        """Write and flush one frame; OutputError (file closed, partial line cut) if it cannot."""
+        if self.error is not None:
+            raise self.error
         msg.channel = self.channel  # the log names the bus channel, e.g. vcan0
-        self.writer.on_message_received(msg)
-        self.writer.file.flush()
+        try:
+            self.writer.on_message_received(msg)
+            self.writer.file.flush()
+        except OSError as exc:
+            self._abandon(exc)
+            assert self.error is not None
+            raise self.error from None
         self.frames += 1
 
+    def _abandon(self, exc: OSError) -> None:
+        """After a write error: close the file without the unwritten rest, cut a partial last line."""
+        self.error = OutputError(f"cannot write {self.path}: {_reason(exc)}; {self.frames} frames kept", self.path)
+        self.stop_reason = str(self.error)
+        file = self.writer.file
+        with contextlib.suppress(Exception):  # its flush fails again; the descriptor is closed anyway
+            file.close()
+        if not file.closed:  # pragma: no cover - CPython closes the descriptor even if flush fails
+            with contextlib.suppress(Exception):
+                os.close(file.fileno())
+        _cut_partial_line(self.path)
 
     def run(self, stop: threading.Event | None = None, *, duration: float | None = None,
             count: int | None = None, poll: float = 0.1) -> str:
@@ -103,15 +135,37 @@ class Recorder:
                     return self.stop_reason
 
     def close(self) -> None:
+        """Close the log (idempotent; never raises: a write error is in :attr:`error`)."""
         if not self.writer.file.closed:
-            self.writer.file.flush()
-            self.writer.stop()
+            try:
+                self.writer.file.flush()
+                self.writer.stop()
+            except OSError as exc:
+                self._abandon(exc)
 
     def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _reason(exc: BaseException) -> str:
+    return (exc.strerror if isinstance(exc, OSError) and exc.strerror else None) or str(exc) or type(exc).__name__
+
+
+def _cut_partial_line(path: Path, tail: int = 4096) -> None:
+    """Truncate ``path`` after its last newline (a write that failed may have left part of a line)."""
+    with contextlib.suppress(OSError):
+        with path.open("rb+") as f:
+            size = f.seek(0, os.SEEK_END)
+            start = max(0, size - tail)
+            f.seek(start)
+            chunk = f.read()
+            if chunk.endswith(b"\n") or not chunk:
+                return
+            cut = chunk.rfind(b"\n")
+            f.truncate(start + cut + 1 if cut >= 0 else start)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -134,17 +188,23 @@ def run(args: argparse.Namespace) -> int:
             try:
                 try:
                     recorder = Recorder(bus, args.output, channel=channel_name(cfg), append=args.append)
-                except OSError as exc:
-                    raise ToolError(f"cannot write {args.output}: {exc.strerror or exc}") from None
+                except OutputError as exc:
+                    raise ToolError(str(exc)) from None
                 banner(TOOL, f"recording {describe(cfg)} to {args.output}")
                 try:
                     recorder.run(signals.event, duration=args.duration, count=args.count)
+                except OutputError as exc:
+                    report_error(TOOL, str(exc))
+                    return exc.exit_status
                 except bus_lost_types() as exc:
                     recorder.close()
                     report_error(TOOL, f"{one_line(exc)}; {recorder.frames} frames recorded to {args.output}")
                     return 1
                 finally:
                     recorder.close()
+                if recorder.error is not None:
+                    report_error(TOOL, str(recorder.error))
+                    return recorder.error.exit_status
             finally:
                 shutdown_quietly(bus)
         banner(TOOL, f"{recorder.frames} frames recorded to {args.output}")
