@@ -78,9 +78,11 @@ class OutputError(RunError):
     """A file of the run's output could not be written (disk full, file too large, read-only
     folder); the message names the file.  What could be written is kept complete."""
 
-    def __init__(self, message: str, path: object = None) -> None:
+    def __init__(self, message: str, path: object = None, summary: dict | None = None) -> None:
         super().__init__(message)
         self.path = path
+        #: the run's summary (as far as computed) when write_run raised it, so a caller can still report it
+        self.summary = summary
 
 
 def exit_status(exc: BaseException) -> int | None:

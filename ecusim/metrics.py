@@ -206,7 +206,7 @@ def write_run(r: RunResult, folder: Path, extra: dict | None = None) -> dict:
         s["output_errors"] = [str(exc) for exc in failed[:-1]]
         mark_incomplete(folder, s, str(failed[-1]))
         more = f" (and {len(failed) - 1} more file{'s' if len(failed) > 2 else ''})" if len(failed) > 1 else ""
-        raise OutputError(f"{failed[0]}{more}", failed[0].path)
+        raise OutputError(f"{failed[0]}{more}", failed[0].path, summary=s)
     write_summary(folder, s)
     return s
 
