@@ -20,7 +20,7 @@ import can
 
 from bus.channel import ChannelCore
 from bus.codec import Codec
-from bus.errors import BusLost, CodecError, HubError
+from bus.errors import BusLost, CodecError, HubError, OutputError
 from bus.factory import BusSpec, open_bus
 from bus.hub import DEFAULT_CHANNEL, Hub
 from bus.protocol import END_OF_RUN
@@ -30,7 +30,7 @@ from ecu.node import EcuCore
 from ecusim import params
 from ecusim.clock import EndRequested, StepTimeout, driver
 from ecusim.faults import FaultPlan
-from ecusim.metrics import write_run
+from ecusim.metrics import write_figures_safely, write_run
 from ecusim.proc import Stop
 from ecusim.result import RunResult
 from ecusim.scenario import FaultConfig, Scenario
@@ -170,6 +170,9 @@ def run_recorder(sc: Scenario, spec: BusSpec, codec: Codec, path: Path, report: 
     except BusLost as exc:
         report("exit", node="recorder", reason=f"bus lost: {exc}", frames=rec.frames)
         return EXIT_BUS_LOST
+    except OutputError as exc:  # bus.log kept complete up to its last frame
+        report("exit", node="recorder", reason=str(exc), frames=rec.frames)
+        return EXIT_ERROR
     finally:
         rec.close()
         bus.shutdown()
@@ -255,11 +258,13 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
         timing_summary = clock.summary(stepper)
         if timing_summary is not None:
             extra["timing"] = timing_summary
-        summary = write_run(result, folder, extra=extra)
-        if figures and len(result.t):
-            from ecusim.figures import write_figures  # noqa: PLC0415 - matplotlib, an optional heavy import
-
-            write_figures(result, folder)
+        try:
+            summary = write_run(result, folder, extra=extra)
+            if figures and len(result.t):
+                write_figures_safely(result, folder, summary)
+        except OutputError as exc:  # one line naming the file; summary.json says complete: false if it could
+            status, error = EXIT_ERROR, str(exc)
+            summary = exc.summary or {"complete": False}
         report("done", node="plant", status=status, error=error, folder=str(folder), summary=summary)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     return status

@@ -35,13 +35,14 @@ from pathlib import Path
 from typing import Any
 
 from bus.codec import Codec
-from bus.errors import BusError, RunError
+from bus.errors import BusError, OutputError, RunError
 from bus.factory import BusSpec, open_bus
 from bus.hub import DEFAULT_HOST, DEFAULT_PORT, check_host
 from bus.protocol import PROCESS_KINDS
 from bus.stats import frame_bits
 from ecusim import params, roles
 from ecusim.faults import FaultPlan, describe
+from ecusim.metrics import append_lines, make_folder, write_summary
 from ecusim.proc import Stop, die_with_parent, set_process_name, stop_on_signals
 from ecusim.scenario import BabblingNode, EcuCrash, EcuHang, EcuRestart, FaultConfig, NodeBusOff, Scenario
 from ecusim.shell import EXIT_ERROR, Control
@@ -271,7 +272,7 @@ class Supervisor:
         """Start the bus and every node; with ``hold`` the plant pauses before step 0 (lockstep)."""
         sc = self.sc
         self._t0 = time.monotonic()
-        self.folder.mkdir(parents=True, exist_ok=True)
+        make_folder(self.folder)  # OutputError (one line) if it cannot be created
         self.display = None
         if live:
             # rich: an optional heavy import, only for the live view (lazy: runs without it never load it)
@@ -307,7 +308,7 @@ class Supervisor:
         elif isinstance(exc, Stop):
             self.status, self.reason = 143, "terminated (SIGTERM)"
         else:
-            if not isinstance(exc, BusError):
+            if not isinstance(exc, (BusError, OutputError)):
                 self.status, self.reason = 1, f"{type(exc).__name__}: {exc}"
                 self.finish()
                 raise exc
@@ -535,12 +536,16 @@ class Supervisor:
     def _finish_folder(self, status: int, reason: str) -> None:
         """Add the supervisor's events and the bus statistics to what the plant wrote."""
         self.events.append({"t_wall": self._wall(), "event": "run_end", "status": status, "reason": reason})
-        with (self.folder / "events.jsonl").open("a") as f:
-            for ev in self.events:
-                f.write(json.dumps(ev) + "\n")
+        errors: list[str] = []
+        try:
+            append_lines(self.folder / "events.jsonl", [json.dumps(ev) for ev in self.events])
+        except OutputError as exc:
+            errors.append(str(exc))
         path = self.folder / "summary.json"
-        summary: dict[str, Any] = (json.loads(path.read_text()) if path.is_file()
-                                   else {"scenario": self.sc.name, "complete": False})
+        try:
+            summary: dict[str, Any] = json.loads(path.read_text())
+        except (OSError, ValueError):
+            summary = {"scenario": self.sc.name, "complete": False}
         summary["complete"] = bool(summary.get("complete")) and status == 0  # every step, every node well
         summary["run"] = {"status": status, "reason": reason, "wall_s": self._wall(),
                           "processes": {n.name: {"pid": n.proc.pid, "exitcode": n.exitcode, "cpu_s": n.cpu_s}
@@ -568,5 +573,13 @@ class Supervisor:
             lockstep = not params.timing(self.sc).realtime
             sim = summary.get("sim_time_s") if lockstep else None
             summary["bus"] = roles.bus_summary(log_path, self.codec, sim)
-        path.write_text(json.dumps(summary, indent=2) + "\n")
+        if errors:
+            summary["complete"] = False
+            summary.setdefault("output_errors", []).extend(errors)
+        try:
+            write_summary(self.folder, summary)
+        except OutputError as exc:
+            errors.append(str(exc))
         self.summary = summary
+        if errors and self.status == 0:
+            self.status, self.reason = 1, errors[0]
