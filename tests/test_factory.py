@@ -17,7 +17,7 @@ from can.interfaces.socketcand import SocketCanDaemonBus
 
 from bus.factory import STOCK_LOGGER, BusLost, BusUnavailable, FrameParser, HubBus, open_bus, quiet_stock_client
 from bus.hub_process import HubProcess
-from ecusim.scenario import BusConfig
+from bus.factory import BusSpec
 
 
 @pytest.fixture
@@ -41,8 +41,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def hub_cfg(port: int, **options) -> BusConfig:
-    return BusConfig(options={"port": port, **options})
+def hub_cfg(port: int, **options) -> BusSpec:
+    return BusSpec(options={"port": port, **options})
 
 
 class BadServer:
@@ -129,17 +129,17 @@ def test_a_failing_handshake_is_retried_then_reported(behaviour, reason):
 
 
 def test_other_interfaces_are_passed_to_python_can(buses):
-    a = buses(BusConfig(interface="virtual", channel="factory-test"))
-    b = buses(BusConfig(interface="virtual", channel="factory-test"), receive_own_messages=False)
+    a = buses(BusSpec(interface="virtual", channel="factory-test"))
+    b = buses(BusSpec(interface="virtual", channel="factory-test"), receive_own_messages=False)
     assert type(a).__name__ == "VirtualBus"
     a.send(can.Message(arbitration_id=0x55, is_extended_id=False, data=b"v"))
     assert b.recv(2).arbitration_id == 0x55
     with pytest.raises(BusUnavailable, match="^cannot open the bus: interface 'no-such-interface'"):
-        open_bus(BusConfig(interface="no-such-interface", channel="x"))
+        open_bus(BusSpec(interface="no-such-interface", channel="x"))
 
 
 def test_overrides_win_over_the_scenario_options(hub, buses):
-    cfg = BusConfig(channel="vcan7", options={"port": 1})  # nothing on port 1
+    cfg = BusSpec(channel="vcan7", options={"port": 1})  # nothing on port 1
     bus = buses(cfg, port=hub.port, timeout=2.0)
     assert bus.channel == "vcan7" and f":{hub.port}" in bus.channel_info
     assert buses(cfg, port=hub.port, channel="vcan8").channel == "vcan8"

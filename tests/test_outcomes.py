@@ -84,15 +84,15 @@ def test_a_stopped_hub_is_named_not_a_step_timeout_of_the_nodes(tmp_path, no_orp
 
 
 def test_a_real_time_run_whose_commands_mostly_miss_fails(tmp_path, no_orphans):
-    # 0.25 ms a step (speedup 400): no ECU answers within a period, so almost every command misses
-    sc = _scenario(tmp_path, duration=2.0, timing={"mode": "realtime", "speedup": 400.0},
-                   platoon={"followers": 3})
+    # 1 ms a step (speedup 100, the most a scenario may ask) for 20 followers on 2 cores: most commands miss
+    sc = _scenario(tmp_path, duration=4.0, timing={"mode": "realtime", "speedup": 100.0},
+                   platoon={"followers": 20})
     proc = subprocess.run([sys.executable, "-m", "ecusim.cli", "up", str(sc), "--out", str(tmp_path / "rt"),
                            "--port", "0", "--no-figures", "--quiet"], cwd=ROOT, capture_output=True, text=True,
                           timeout=60)
     s = json.loads((tmp_path / "rt" / "summary.json").read_text())
     missed = s["timing"]["deadline_misses"]
-    assert missed > 0.1 * 20 * 3, s["timing"]
+    assert missed > 0.1 * 40 * 20, s["timing"]
     assert proc.returncode == 1 and "missed their deadline" in proc.stderr
     assert s["complete"] is False
 
