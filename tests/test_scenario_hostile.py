@@ -419,3 +419,24 @@ def test_recorder_stops_on_a_write_error_with_a_complete_log(tmp_path):
     data = log.read_bytes()
     assert 0 < frames < 5000 and data.endswith(b"\n") and len(data) <= 10_000
     assert sum(1 for _ in can.LogReader(str(log))) == frames
+
+
+def test_up_with_a_file_size_limit_fails_in_one_line_and_keeps_complete_lines(tmp_path, no_orphans):
+    """``ecu-sim up`` under RLIMIT_FSIZE of 64 KiB (every process): bus.log (~1 MB for 30 s) is
+    the first file to hit it. The run fails with one line naming bus.log, summary.json says
+    complete: false, and bus.log ends on a complete line that python-can reads back."""
+    import can
+
+    path = _short_scenario(tmp_path)
+    out = tmp_path / "up"
+    proc = subprocess.run([sys.executable, "-m", "ecusim.cli", "up", str(path), "--out", str(out), "--port", "0",
+                           "--no-figures", "--quiet"], cwd=tmp_path, env=ENV, capture_output=True, text=True,
+                          timeout=120, preexec_fn=_fsize_limit(64 << 10))
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    failed = [line for line in proc.stderr.splitlines() if "run failed" in line]
+    assert len(failed) == 1 and "bus.log" in failed[0] and "File too large" in failed[0], proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is False
+    log = (out / "bus.log").read_bytes()
+    assert log.endswith(b"\n") and len(log) <= 64 << 10
+    assert sum(1 for _ in can.LogReader(str(out / "bus.log"))) == log.count(b"\n")
