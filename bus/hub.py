@@ -818,17 +818,19 @@ class Hub:
         mapped = getattr(addr, "ipv4_mapped", None)
         if mapped is not None:
             addr = mapped
-        if not addr.is_loopback:
+        # a client on this machine (loopback, or one of its own addresses): its socket is in this
+        # kernel's tables, and only the hub's user may connect, whatever the allow-list says
+        found = None if self.uid is None else peer_socket(c.peer_addr, c.local_addr)
+        if found is None and self.uid is not None and mapped is not None:  # IPv4 client, dual-stack socket
+            found = peer_socket((str(mapped), c.peer_addr[1]),
+                                (c.local_addr[0].removeprefix("::ffff:"), c.local_addr[1]))
+        if not addr.is_loopback and found is None:  # another host
             if any(addr in net for net in self.allow):
                 return None
             return "address not in the allow-list (--allow-remote)"
-        c.local = True
+        c.local = addr.is_loopback
         if self.uid is None:
             return None
-        found = peer_socket(c.peer_addr, c.local_addr)
-        if found is None and mapped is not None:  # an IPv4 client of a dual-stack socket
-            found = peer_socket((str(mapped), c.peer_addr[1]),
-                                (c.local_addr[0].removeprefix("::ffff:"), c.local_addr[1]))
         if found is None:
             return "cannot tell which user owns it"
         if found[0] != self.uid:

@@ -7,6 +7,7 @@ in count and time. The figures these tests bound are printed by ``benchmarks/hub
 
 from __future__ import annotations
 
+import encodings.idna  # noqa: F401  (loaded before a child drops to nobody, who cannot read it)
 import multiprocessing as mp
 import os
 import select
@@ -17,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import can
 import pytest
@@ -24,7 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bus.factory import open_bus, quiet_stock_client
-from bus.hub import MAX_IDS, MAX_PENDING
+from bus.hub import MAX_IDS, MAX_PENDING, Hub
 from bus.hub_process import HubProcess
 from bus.hub_protocol import MAX_LINE, STATE_HI, STATE_OPEN, STATE_RAW, Send, parse_command, parse_send
 from ecusim.scenario import BusConfig
@@ -216,14 +218,14 @@ def test_no_byte_stream_crashes_the_hub_or_changes_what_others_receive(fuzz_hub,
 # ---------------------------------------------------------------------------- a closed hub
 
 
-def _as_nobody_try(port: int, out) -> None:
+def _as_nobody_try(port: int, out, host: str = "127.0.0.1") -> None:
     """Child process: become ``nobody``, connect, try to send frames; report what came back."""
     os.setgroups([])
     os.setgid(NOBODY)
     os.setuid(NOBODY)
     got = b""
     try:
-        s = socket.create_connection(("127.0.0.1", port), timeout=3)
+        s = socket.create_connection((host, port), timeout=3)
         try:
             s.sendall(b"< open vcan0 >< rawmode >< send 123 1 66 >< send 124 1 66 >")
         except OSError:
@@ -237,8 +239,9 @@ def _as_nobody_try(port: int, out) -> None:
     except OSError as exc:
         got += f"[{type(exc).__name__}]".encode()
     try:
-        stock_bus(port).shutdown()
-        got += b"[stock opened]"
+        if host == "127.0.0.1":
+            stock_bus(port).shutdown()
+            got += b"[stock opened]"
     except Exception as exc:  # noqa: BLE001 - any failure is the point
         got += f"[stock failed: {type(exc).__name__}]".encode()
     out.put((os.getuid(), got))
@@ -308,14 +311,41 @@ def test_allow_remote_takes_an_allow_list_warns_and_prints_a_reachable_address()
     assert proc.returncode == 2 and "not-an-address" in proc.stderr
 
 
-def test_an_address_outside_the_allow_list_is_refused():
+@pytest.mark.skipif(os.geteuid() != 0, reason="switching a test process to user nobody needs root")
+def test_another_user_on_this_machine_is_refused_on_its_own_address_in_the_allow_list():
+    """--allow-remote opens the hub to other hosts, not to other users of this one: a client
+    whose socket is in this kernel's tables is held to the hub's user, whatever its address."""
     addr = _non_loopback_address()
     if addr is None:
         pytest.skip("no non-loopback address on this machine to connect from")
-    with HubProcess("0.0.0.0", allow_remote="10.0.0.0/8") as hub:
-        outside = Raw(hub.port, addr, source=addr)
-        assert outside.drain(1.0) == b"" and outside.eof
+    with HubProcess("0.0.0.0", allow_remote=f"{addr}/24") as hub:
+        listener = Raw(hub.port).open()
+        out = CTX.Queue()
+        p = CTX.Process(target=_as_nobody_try, args=(hub.port, out, addr), daemon=True)
+        p.start()
+        try:
+            uid, got = out.get(timeout=WAIT)
+        finally:
+            p.join(5)
+            if p.is_alive():
+                p.kill()
+        assert uid == NOBODY and b"< hi >" not in got, got
+        assert listener.drain(0.3) == b""
         assert hub.stats().refused == 1
+        mine = Raw(hub.port, addr, source=addr)  # the hub's own user on the same address is served
+        mine.expect(b"< hi >")
+        mine.close()
+
+
+def test_another_host_is_admitted_only_from_the_allow_list():
+    """The admission rule for a peer that is not on this machine (its socket is in no table of
+    this kernel): served only from the allow-list. (A second host would need a network
+    namespace; the rule is checked on the hub's own decision.)"""
+    hub = Hub("0.0.0.0", allow_remote="10.0.0.0/8")
+    local = ("192.0.2.2", 29536)
+    assert hub._admit(SimpleNamespace(peer_addr=("10.1.2.3", 40000), local_addr=local, local=False)) is None
+    why = hub._admit(SimpleNamespace(peer_addr=("203.0.113.5", 40000), local_addr=local, local=False))
+    assert why == "address not in the allow-list (--allow-remote)"
 
 
 # ---------------------------------------------------------------------------- bounded hub
