@@ -57,6 +57,7 @@ class ChannelCore(FrameCore):
         super().__init__()
         self.timing, self.steps = timing, steps
         self.last_sync: int | None = None  # the last SIM_Sync taken (None: the next one is taken)
+        self.sync_stamp = 0.0  # its bus stamp
         self.codec = codec
         self.channel = channel
         self.plan = plan
@@ -124,9 +125,13 @@ class ChannelCore(FrameCore):
             if self.steps is not None and self.last_sync != self.steps - 1:
                 self.refuse(REFUSED_END)  # an end before the last step is not the plant's
                 return []
-        elif self.last_sync is not None and not self.timing.next_step(k, self.last_sync):
+        elif (self.steps is not None and k >= self.steps) or (
+                self.last_sync is not None
+                and not self.timing.next_step(k, self.last_sync, frame.timestamp - self.sync_stamp)):
             self.refuse(REFUSED_STEP)  # a repeat, an old step or a jump ahead: not the step clock's
             return []
+        if k != END_OF_RUN:
+            self.sync_stamp = frame.timestamp
         # a new step while the last is open: some BSM never came (a late or dead ECU);
         # decide with what arrived, links from silent senders are not delivered
         out = self._decide() if self.k is not None else []

@@ -28,7 +28,7 @@ class Lockstep:
     #: the channel decides a step when every expected BSM is in
     channel_deadline_s: float | None = None
 
-    def next_step(self, k: int, last: int) -> bool:
+    def next_step(self, k: int, last: int, elapsed_s: float) -> bool:
         """SIM_Sync(k) after SIM_Sync(last) is the step clock's next tick: exactly last + 1."""
         return k == last + 1
 
@@ -62,9 +62,12 @@ class Realtime:
         """A step still open this long after its SIM_Sync is decided with the BSMs that came."""
         return 0.5 * self.period_s
 
-    def next_step(self, k: int, last: int) -> bool:
-        """A later step (a node that fell behind may have missed some), not an earlier or the same."""
-        return k > last
+    def next_step(self, k: int, last: int, elapsed_s: float) -> bool:
+        """A later step, but no further ahead than the wall clock has moved since SIM_Sync(last)
+        (``elapsed_s``, by bus stamps) plus two and a half ticks (slack for stamps and float
+        rounding): a node that fell behind may have missed some, and one foreign SIM_Sync far
+        ahead cannot throw it out of the run."""
+        return last < k <= last + 2.5 + elapsed_s / self.period_s
 
     def v2v_fresh(self, counter: int | None, k: int, age_s: float, used: int | None) -> bool:
         return (age_s <= self.max_age_s and counter is not None and counter != used

@@ -19,7 +19,7 @@ from typing import Protocol
 import can
 
 from bus.codec import Codec
-from bus.core import REFUSED_END, REFUSED_LENGTH, REFUSED_STEP, FrameCore
+from bus.core import REFUSED_DUPLICATE, REFUSED_END, REFUSED_LENGTH, REFUSED_STEP, FrameCore
 from bus.errors import CodecError
 from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, STEP_LOW_MASK, TRANSFER
 from bus.timing import Lockstep, Timing
@@ -103,10 +103,18 @@ class EcuCore(FrameCore):
         if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
             return []
         try:
+            # the plant sends one of each per step, right before SIM_Sync: the last one counts,
+            # and one before it in the same step was not the plant's (counted)
             if fid == self.id_radar:
-                self.radar = self.codec.decode(frame).signals
+                radar = self.codec.decode(frame).signals
+                if self.radar is not None:
+                    self.refuse(REFUSED_DUPLICATE)
+                self.radar = radar
             elif fid == self.id_ego:
-                self.ego = self.codec.decode(frame).signals
+                ego = self.codec.decode(frame).signals
+                if self.ego is not None:
+                    self.refuse(REFUSED_DUPLICATE)
+                self.ego = ego
             elif fid in self.id_rx:
                 d = self.codec.decode(frame)
                 self.deliver(self.id_rx[fid], float(d.signals["Accel"]), d.counter, bool(d.e2e_ok), frame.timestamp)
@@ -118,7 +126,6 @@ class EcuCore(FrameCore):
             self.refuse(REFUSED_LENGTH)
             return []
         if fid == self.id_sync:
-            self.sync_stamp = frame.timestamp
             if k == END_OF_RUN:
                 if self.steps is None or self.last_step == self.steps - 1:
                     self.ended = True
@@ -126,9 +133,12 @@ class EcuCore(FrameCore):
                     self.refuse(REFUSED_END)
                 return []
             k = int(k)
-            if self.last_step is not None and not self.timing.next_step(k, self.last_step):
+            if (self.steps is not None and k >= self.steps) or (
+                    self.last_step is not None
+                    and not self.timing.next_step(k, self.last_step, frame.timestamp - self.sync_stamp)):
                 self.refuse(REFUSED_STEP)  # a repeat, an old step or a jump ahead: not the step clock's
                 return []
+            self.sync_stamp = frame.timestamp  # (V2V ages are taken from it)
             return self.step(k)
         return []
 

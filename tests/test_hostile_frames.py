@@ -56,7 +56,7 @@ def test_no_frame_raises_in_any_core(batch):
         ecu.handle(f)
         chan.handle(f)
         plant.handle(f)
-    assert set(ecu.refused) | set(chan.refused) | set(plant.refused) <= {"length", "value"}
+    assert set(ecu.refused) | set(chan.refused) | set(plant.refused) <= {"length", "value", "step", "end", "duplicate"}
 
 
 def _short(frame_id: int, length: int) -> can.Message:
@@ -191,3 +191,79 @@ def test_foreign_step_frames_do_not_end_or_desynchronise_a_lockstep_run(ecu_sim)
     conflicts = out.events("command_conflict")
     assert [(e["step"], e["vehicle"], e["applied"]) for e in conflicts] == [(10, 3, -1.5)]
     assert s["command_conflicts"] == 1
+
+
+def _sync_at(k: int, stamp: float) -> can.Message:
+    f = _sync(k)
+    f.timestamp = stamp
+    return f
+
+
+def test_in_real_time_a_step_may_be_skipped_but_not_jumped_far_ahead():
+    from bus.timing import Realtime
+
+    ecu = EcuCore(CODEC, params.controller_params(SC), 1, Realtime(period_s=0.1), steps=1000)
+    assert ecu.handle(_sync_at(0, 10.0))
+    assert ecu.handle(_sync_at(100_000, 10.05)) == []  # far beyond the run and the clock
+    assert ecu.handle(_sync_at(500, 10.05)) == []  # within the run, but 50 s ahead of the clock
+    assert ecu.refused == {"step": 2}
+    assert ecu.handle(_sync_at(1, 10.1))  # the plant's next tick
+    assert ecu.handle(_sync_at(4, 10.2))  # fell behind: 1 tick of clock + 2.5 -> up to step 4
+    assert ecu.handle(_sync_at(4, 10.2)) == [] and ecu.refused == {"step": 3}  # a repeat
+
+
+def test_a_second_sensor_frame_in_a_step_is_counted_and_the_last_one_counts():
+    ecu = EcuCore(CODEC, params.controller_params(SC), 1)
+    forged = CODEC.encode("PLANT_Radar_1", {"Range": 1.0, "RangeRate": -5.0, "Valid": 1})
+    real = CODEC.encode("PLANT_Radar_1", {"Range": 16.63, "RangeRate": 0.0, "Valid": 1})
+    ecu.handle(forged)
+    ecu.handle(real)
+    assert ecu.refused == {"duplicate": 1} and ecu.radar == {"Range": 16.63, "RangeRate": 0.0, "Valid": 1}
+
+
+def test_a_far_ahead_sync_does_not_stop_a_real_time_run(tmp_path, no_orphans):
+    """Real time at speedup 1 (3 s): an outside client sends SIM_Sync(100000) and SIM_Sync(29)
+    + end-of-run after 1 s. Every node refuses them; the run completes with no deadline misses."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    import yaml
+    from conftest import processes_named
+
+    from bus.factory import BusSpec
+
+    data = yaml.safe_load(NGSIM.read_text())
+    data.update(duration=3.0, timing={"mode": "realtime", "speedup": 1.0}, platoon={"followers": 3},
+                dbc=str(ROOT / "dbc" / "platoon.dbc"))
+    data["leader"]["profile"] = str(ROOT / "scenarios" / "data" / "ngsim_i80_leader.csv")
+    (tmp_path / "rt.yaml").write_text(yaml.safe_dump(data))
+    out = tmp_path / "rt"
+    with socket.socket() as probe:  # a free port for the run's hub (the client must know it)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(tmp_path / "rt.yaml"), "--out", str(out),
+                           "--no-figures", "--quiet", "--port", str(port)], cwd=ROOT, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 20
+        while not processes_named("ecu-sim-plant") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        bus = open_bus(BusSpec(options={"port": port}))
+        try:
+            for k in (100_000, 29, 0xFFFFFFFF):
+                bus.send(CODEC.encode("SIM_Sync", {"Step": k}))
+        finally:
+            bus.shutdown()
+        _, stderr = up.communicate(timeout=30)
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.communicate()
+    assert up.returncode == 0, stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] is True and s["timing"]["deadline_misses"] == 0
+    for node in ("ecu1", "ecu2", "ecu3", "channel"):
+        assert s["refused_frames"][node] == {"step": 2, "end": 1}, (node, s["refused_frames"])
