@@ -27,6 +27,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator, model_validator
 
 from bus.errors import ConfigError
+from bus.files import read_bounded_text
 from bus.protocol import FAULT_KINDS, FRAME_FAULT_MESSAGES, MAX_FOLLOWERS
 
 #: at most one error line this long (a 100k-character key or value is cut, control characters escaped)
@@ -710,18 +711,7 @@ def check_yaml_shape(text: str) -> str | None:
 def read_yaml(path: Path) -> Any:
     """The YAML document of a scenario file, within the file-size, depth and node limits;
     ScenarioError (one line) for anything else."""
-    try:
-        with path.open("rb") as f:
-            raw = f.read(MAX_SCENARIO_BYTES + 1)
-    except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
-        why = getattr(exc, "strerror", None) or str(exc)
-        raise ScenarioError(f"{path}: cannot read scenario ({why})") from None
-    if len(raw) > MAX_SCENARIO_BYTES:
-        raise ScenarioError(f"{path}: scenario file is larger than {MAX_SCENARIO_BYTES} bytes")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    text = read_bounded_text(path, MAX_SCENARIO_BYTES, "scenario", ScenarioError)
     try:
         why = check_yaml_shape(text)
         if why is not None:

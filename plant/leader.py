@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from bus.errors import ConfigError
+from bus.files import read_bounded_text
 
 
 class ProfileError(ConfigError, ValueError):
@@ -45,18 +46,7 @@ class LeaderProfile:
     @classmethod
     def load(cls, path: str | Path) -> LeaderProfile:
         path = Path(path)
-        try:
-            with path.open("rb") as fb:
-                raw = fb.read(MAX_PROFILE_BYTES + 1)
-        except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
-            why = getattr(exc, "strerror", None) or exc
-            raise ProfileError(f"{path}: cannot read leader profile ({why})") from None
-        if len(raw) > MAX_PROFILE_BYTES:
-            raise ProfileError(f"{path}: leader profile is larger than {MAX_PROFILE_BYTES} bytes")
-        try:
-            text = raw.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise ProfileError(f"{path}: leader profile is not UTF-8 text (byte {exc.start}): not a CSV file") from None
+        text = read_bounded_text(path, MAX_PROFILE_BYTES, "leader profile", ProfileError)
         if "\0" in text:
             raise ProfileError(f"{path}: leader profile contains NUL bytes: not a CSV file")
         try:
