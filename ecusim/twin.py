@@ -111,7 +111,7 @@ class Twin(FrameEngine):
         a_prev = rec.A[k - 1].tolist() if k else [0.0] * (self.n + 1)
         u = st.u
         ecus = self.ecus
-        modes, alphas, betas, flags = [], [], [], []
+        M, AL, BE, F = rec.M[k], rec.AL[k], rec.BE[k], rec.F[k]
         for i, (gap, rate) in enumerate(plant.radars(), start=1):
             r = rx[i]
             out = ecus[i].logic.step(k, (q_range(gap), q_rate(rate), 1), (q_pos(x[i]), q_speed(v[i]), a_prev[i]),
@@ -119,11 +119,7 @@ class Twin(FrameEngine):
             u[i - 1] = out.u
             pos[i] = q_bsm_pos(out.position)
             bsm_acc[i] = q_bsm_acc(out.u)
-            modes.append(out.mode)
-            alphas.append(out.alpha)
-            betas.append(out.beta)
-            flags.append(out.flags)
-        rec.M[k, 1:], rec.AL[k, 1:], rec.BE[k, 1:], rec.F[k, 1:] = modes, alphas, betas, flags
+            M[i], AL[i], BE[i], F[i] = out.mode, out.alpha, out.beta, out.flags
         st.status_seen = self.n
         st.monitor_frames.clear()  # (nobody reads PLANT_CmdMonitor in process; the twin sends no frames)
         delivered = chan.channel.step(k, pos, None)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, cast
 
 import can
 
@@ -303,7 +303,7 @@ class PlantStepper:
         u = self.u
         lo, hi = self._lo, self._hi
         # the actuators apply what they can
-        if self._clamping or any(ui is not None and not lo <= ui <= hi for ui in u):
+        if self._clamping or self._out_of_range(u, lo, hi):
             u = [self._limit(k, i, ui, lo, hi) for i, ui in enumerate(u, start=1)]
             self._clamping = any(self.limited)
         applied, ev = self.monitor.apply(k, u, c.v[1:])
@@ -318,11 +318,19 @@ class PlantStepper:
                         "RejectedCmds": min(self.crc_rejects[j], 255), "Applied": applied[j],
                         "Step": k & STEP_LOW_MASK}))
                     self.crc_rejects[j] = 0
-        rec.A[k, 0] = rec.U[k, 0] = c.leader_command()
+        rec.A[k, 0] = c.leader_command()
         rec.A[k, 1:] = applied
-        rec.U[k, 1:] = [NAN if ui is None else ui for ui in self.u]
+        if u is not self.u or None in u:  # a command missing or clamped: u differs from a
+            rec.U_differs[k] = [NAN if ui is None else ui for ui in self.u]
         c.advance(applied)
         self._reset_step()
+
+    @staticmethod
+    def _out_of_range(u: list[float | None], lo: float, hi: float) -> bool:
+        if None in u:  # a missing command
+            return any(ui is not None and not lo <= ui <= hi for ui in u)
+        values = cast(list[float], u)  # no None: checked above
+        return min(values) < lo or max(values) > hi
 
     def _limit(self, k: int, i: int, u: float | None, lo: float, hi: float) -> float | None:
         """Command u of follower i clamped to the actuator limits; the first step of each

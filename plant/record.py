@@ -44,7 +44,8 @@ class StepRecord:
         self.X = np.empty((K, n + 1))
         self.V = np.empty((K, n + 1))
         self.A = np.empty((K, n + 1))
-        self.U = np.empty((K, n + 1))
+        #: the received commands where they differ from A (missing: NaN, or clamped); elsewhere u = a
+        self.U_differs: dict[int, list[float]] = {}
         self.M = np.full((K, n + 1), LEADER_MODE, dtype=np.int8)
         self.AL = np.zeros((K, n + 1), dtype=np.int8)
         self.BE = np.zeros((K, n + 1), dtype=np.int8)
@@ -58,7 +59,11 @@ class StepRecord:
         M, F, T = self.M[:K], self.F[:K], self.T
         ev = mode_switch_events(M, T) + flag_events(F, T) + self.events + list(events or [])
         ev.sort(key=lambda e: e["step"])
-        return Recording(t=np.arange(K) * T, x=self.X[:K], v=self.V[:K], a=self.A[:K], u=self.U[:K], mode=M,
+        U = self.A[:K].copy()
+        for k, row in self.U_differs.items():
+            if k < K:
+                U[k, 1:] = row
+        return Recording(t=np.arange(K) * T, x=self.X[:K], v=self.V[:K], a=self.A[:K], u=U, mode=M,
                          alpha=self.AL[:K], beta=self.BE[:K], links=list(self.links), delivered=self.D[:K],
                          events=ev, wall_time_s=wall_time_s, flags=F, counters=dict(counters or {}))
 

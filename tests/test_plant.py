@@ -110,6 +110,6 @@ def test_commands_are_clamped_to_the_actuator_limits():
     st.status_seen, st.chan_done = 2, True
     st.finish()
     assert st.record.A[0, 1:].tolist() == [3.0, -9.0]
-    assert st.record.U[0, 1:].tolist() == [20.0, -30.0]  # what was commanded stays visible
+    assert st.recording().u[0, 1:].tolist() == [20.0, -30.0]  # what was commanded stays visible
     assert [(e["vehicle"], e["command"], e["applied"]) for e in st.events if e["event"] == "accel_limited"] == \
         [(1, 20.0, 3.0), (2, -30.0, -9.0)]
