@@ -1,7 +1,9 @@
 """Fixtures shared by the integration tests."""
 
 import os
+import select
 import signal
+import socket
 import time
 from pathlib import Path
 
@@ -67,3 +69,78 @@ def no_orphans():
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, f"processes left behind: {left}"
+
+
+class Raw:
+    """A raw TCP socketcand client for the hub tests: bytes in, bytes out."""
+
+    def __init__(self, port: int, host: str = "127.0.0.1", *, rcvbuf: int | None = None, source: str | None = None):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        if rcvbuf:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        if source:
+            self.sock.bind((source, 0))
+        self.sock.settimeout(5)
+        self.sock.connect((host, port))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        name, local_port = self.sock.getsockname()
+        self.peer = f"{name}:{local_port}"
+        self.eof = False
+
+    def expect(self, text: bytes) -> None:
+        got = b""
+        while len(got) < len(text):
+            chunk = self.sock.recv(len(text) - len(got))
+            assert chunk, f"closed while waiting for {text!r}"
+            got += chunk
+        assert got == text
+
+    def rawmode(self, channel: str = "vcan0") -> "Raw":
+        """The handshake up to rawmode (no frame may come before its ``< ok >``s are read)."""
+        self.expect(b"< hi >")
+        self.sock.sendall(f"< open {channel} >".encode())
+        self.expect(b"< ok >")
+        self.sock.sendall(b"< rawmode >")
+        self.expect(b"< ok >")
+        return self
+
+    def open(self, channel: str = "vcan0", rawmode: bool = True) -> "Raw":
+        """The handshake; in rawmode followed by an echo round trip (frames flow from then on)."""
+        if not rawmode:
+            self.expect(b"< hi >")
+            self.sock.sendall(f"< open {channel} >".encode())
+            self.expect(b"< ok >")
+            return self
+        self.rawmode(channel)
+        self.sock.sendall(b"< echo >")
+        self.expect(b"< echo >")
+        return self
+
+    def drain(self, seconds: float = 0.3) -> bytes:
+        """Everything readable within ``seconds``; :attr:`eof` says whether the hub closed it."""
+        data, deadline, self.eof = b"", time.monotonic() + seconds, False
+        while (left := deadline - time.monotonic()) > 0:
+            r, _, _ = select.select([self.sock], [], [], left)
+            if not r:
+                break
+            try:
+                chunk = self.sock.recv(65536)
+            except ConnectionResetError:
+                chunk = b""
+            if not chunk:
+                self.eof = True
+                break
+            data += chunk
+        return data
+
+    def closed_within(self, seconds: float) -> bool:
+        self.drain(seconds)
+        return self.eof
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def peer(stats, name: str):
+    """The hub's counters of one client (by its ``host:port``)."""
+    return next(p for p in stats.peers if p.peer == name)

@@ -10,9 +10,7 @@ import asyncio
 import multiprocessing as mp
 import os
 import queue
-import select
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -23,6 +21,7 @@ from pathlib import Path
 import can
 import pytest
 from can.interfaces.socketcand.socketcand import convert_ascii_message_to_can_message
+from conftest import Raw, peer
 
 from bus.factory import BusLost, open_bus
 from bus.hub import Hub, HubError
@@ -84,56 +83,6 @@ def quiet(bus: can.BusABC, seconds: float = 0.3) -> list[can.Message]:
         if m is not None:
             out.append(m)
     return out
-
-
-class Raw:
-    """A raw TCP socketcand client: bytes in, bytes out."""
-
-    def __init__(self, port: int, *, rcvbuf: int | None = None):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        if rcvbuf:
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
-        self.sock.settimeout(5)
-        self.sock.connect(("127.0.0.1", port))
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.peer = "%s:%d" % self.sock.getsockname()
-
-    def expect(self, text: bytes) -> None:
-        got = b""
-        while len(got) < len(text):
-            chunk = self.sock.recv(len(text) - len(got))
-            assert chunk, f"closed while waiting for {text!r}"
-            got += chunk
-        assert got == text
-
-    def rawmode(self, channel: str = "vcan0") -> "Raw":
-        self.expect(b"< hi >")
-        self.sock.sendall(f"< open {channel} >".encode())
-        self.expect(b"< ok >")
-        self.sock.sendall(b"< rawmode >")
-        self.expect(b"< ok >")
-        return self
-
-    def drain(self, seconds: float = 0.3) -> bytes:
-        """Everything readable within ``seconds``; b"" plus EOF flag via :attr:`eof`."""
-        data, deadline, self.eof = b"", time.monotonic() + seconds, False
-        while (left := deadline - time.monotonic()) > 0:
-            r, _, _ = select.select([self.sock], [], [], left)
-            if not r:
-                break
-            chunk = self.sock.recv(65536)
-            if not chunk:
-                self.eof = True
-                break
-            data += chunk
-        return data
-
-    def close(self) -> None:
-        self.sock.close()
-
-
-def peer(stats, name: str):
-    return next(p for p in stats.peers if p.peer == name)
 
 
 # ---------------------------------------------------------------------------- workers (child processes)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import encodings.idna  # noqa: F401  (loaded before a child drops to nobody, who cannot read it)
 import multiprocessing as mp
 import os
-import select
 import socket
 import statistics
 import struct
@@ -22,6 +21,7 @@ from types import SimpleNamespace
 
 import can
 import pytest
+from conftest import Raw, peer
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -72,69 +72,6 @@ def rss_kb(pid: int) -> int:
         if line.startswith("VmRSS:"):
             return int(line.split()[1])
     raise AssertionError("no VmRSS")
-
-
-class Raw:
-    """A raw socketcand client: bytes in, bytes out."""
-
-    def __init__(self, port: int, host: str = "127.0.0.1", *, rcvbuf: int | None = None, source: str | None = None):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        if rcvbuf:
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
-        if source:
-            self.sock.bind((source, 0))
-        self.sock.settimeout(5)
-        self.sock.connect((host, port))
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        host, port_ = self.sock.getsockname()
-        self.peer = f"{host}:{port_}"
-        self.eof = False
-
-    def expect(self, text: bytes) -> None:
-        got = b""
-        while len(got) < len(text):
-            chunk = self.sock.recv(len(text) - len(got))
-            assert chunk, f"closed while waiting for {text!r}"
-            got += chunk
-        assert got == text
-
-    def open(self, channel: str = "vcan0", rawmode: bool = True) -> Raw:
-        self.expect(b"< hi >")
-        self.sock.sendall(f"< open {channel} >".encode())
-        self.expect(b"< ok >")
-        if rawmode:
-            self.sock.sendall(b"< rawmode >")
-            self.expect(b"< ok >")
-            self.sock.sendall(b"< echo >")
-            self.expect(b"< echo >")
-        return self
-
-    def drain(self, seconds: float = 0.3) -> bytes:
-        data, deadline = b"", time.monotonic() + seconds
-        while (left := deadline - time.monotonic()) > 0:
-            r, _, _ = select.select([self.sock], [], [], left)
-            if not r:
-                break
-            try:
-                chunk = self.sock.recv(65536)
-            except ConnectionResetError:
-                chunk = b""
-            if not chunk:
-                self.eof = True
-                break
-            data += chunk
-        return data
-
-    def closed_within(self, seconds: float) -> bool:
-        self.drain(seconds)
-        return self.eof
-
-    def close(self) -> None:
-        self.sock.close()
-
-
-def peer(stats, name: str):
-    return next(p for p in stats.peers if p.peer == name)
 
 
 def frames_of(data: bytes) -> list[bytes]:
@@ -247,18 +184,23 @@ def _as_nobody_try(port: int, out, host: str = "127.0.0.1") -> None:
     out.put((os.getuid(), got))
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="switching a test process to user nobody needs root")
-def test_a_client_of_another_user_is_refused_and_reaches_nothing(hub):
-    listener = Raw(hub.port).open()
+def _run_as_nobody(port: int, host: str = "127.0.0.1") -> tuple[int, bytes]:
+    """:func:`_as_nobody_try` in a forked child: (its uid, what it got back)."""
     out = CTX.Queue()
-    p = CTX.Process(target=_as_nobody_try, args=(hub.port, out), daemon=True)
+    p = CTX.Process(target=_as_nobody_try, args=(port, out, host), daemon=True)
     p.start()
     try:
-        uid, got = out.get(timeout=WAIT)
+        return out.get(timeout=WAIT)
     finally:
         p.join(5)
         if p.is_alive():
             p.kill()
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="switching a test process to user nobody needs root")
+def test_a_client_of_another_user_is_refused_and_reaches_nothing(hub):
+    listener = Raw(hub.port).open()
+    uid, got = _run_as_nobody(hub.port)
     assert uid == NOBODY
     assert b"< hi >" not in got and b"[stock opened]" not in got, got
     assert listener.drain(0.3) == b""  # nothing of what it sent reached the bus
@@ -320,15 +262,7 @@ def test_another_user_on_this_machine_is_refused_on_its_own_address_in_the_allow
         pytest.skip("no non-loopback address on this machine to connect from")
     with HubProcess("0.0.0.0", allow_remote=f"{addr}/24") as hub:
         listener = Raw(hub.port).open()
-        out = CTX.Queue()
-        p = CTX.Process(target=_as_nobody_try, args=(hub.port, out, addr), daemon=True)
-        p.start()
-        try:
-            uid, got = out.get(timeout=WAIT)
-        finally:
-            p.join(5)
-            if p.is_alive():
-                p.kill()
+        uid, got = _run_as_nobody(hub.port, addr)
         assert uid == NOBODY and b"< hi >" not in got, got
         assert listener.drain(0.3) == b""
         assert hub.stats().refused == 1
