@@ -4,6 +4,8 @@ import os
 import select
 import signal
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -144,3 +146,28 @@ class Raw:
 def peer(stats, name: str):
     """The hub's counters of one client (by its ``host:port``)."""
     return next(p for p in stats.peers if p.peer == name)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def up_while(scenario, out, act, *extra: str, port: int = 0, settle_s: float = 0.3,
+             timeout: float = 60.0) -> subprocess.CompletedProcess:
+    """``ecu-sim up SCENARIO`` (quiet, no figures, the hub on ``port``); once its plant runs and
+    ``settle_s`` more have passed, ``act()``; the finished process (killed if it outlives ``timeout``)."""
+    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(scenario), "--out", str(out), "--port",
+                           str(port), "--no-figures", "--quiet", *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not processes_named("ecu-sim-plant") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert processes_named("ecu-sim-plant"), "the run did not start"
+        time.sleep(settle_s)
+        act()
+        stdout, stderr = up.communicate(timeout=timeout)
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.communicate()
+    return subprocess.CompletedProcess(up.args, up.returncode, stdout, stderr)

@@ -7,15 +7,18 @@ by an outside client during a lockstep run leave the run complete and equal to t
 """
 
 import json
+import socket
 from pathlib import Path
 
 import can
+import yaml
+from conftest import up_while
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bus.channel import ChannelCore
 from bus.codec import Codec
-from bus.factory import open_bus
+from bus.factory import BusSpec, open_bus
 from ecu.node import EcuCore
 from ecusim import params, testing
 from ecusim.engine import FrameEngine
@@ -224,16 +227,6 @@ def test_a_second_sensor_frame_in_a_step_is_counted_and_the_last_one_counts():
 def test_a_far_ahead_sync_does_not_stop_a_real_time_run(tmp_path, no_orphans):
     """Real time at speedup 1 (3 s): an outside client sends SIM_Sync(100000) and SIM_Sync(29)
     + end-of-run after 1 s. Every node refuses them; the run completes with no deadline misses."""
-    import socket
-    import subprocess
-    import sys
-    import time
-
-    import yaml
-    from conftest import processes_named
-
-    from bus.factory import BusSpec
-
     data = yaml.safe_load(NGSIM.read_text())
     data.update(duration=3.0, timing={"mode": "realtime", "speedup": 1.0}, platoon={"followers": 3},
                 dbc=str(ROOT / "dbc" / "platoon.dbc"))
@@ -243,25 +236,17 @@ def test_a_far_ahead_sync_does_not_stop_a_real_time_run(tmp_path, no_orphans):
     with socket.socket() as probe:  # a free port for the run's hub (the client must know it)
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(tmp_path / "rt.yaml"), "--out", str(out),
-                           "--no-figures", "--quiet", "--port", str(port)], cwd=ROOT, stdout=subprocess.PIPE,
-                          stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 20
-        while not processes_named("ecu-sim-plant") and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(1.0)
+
+    def forge() -> None:
         bus = open_bus(BusSpec(options={"port": port}))
         try:
             for k in (100_000, 29, 0xFFFFFFFF):
                 bus.send(CODEC.encode("SIM_Sync", {"Step": k}))
         finally:
             bus.shutdown()
-        _, stderr = up.communicate(timeout=30)
-    finally:
-        if up.poll() is None:
-            up.kill()
-            up.communicate()
+
+    up = up_while(tmp_path / "rt.yaml", out, forge, port=port, settle_s=1.0, timeout=30)
+    stderr = up.stderr
     assert up.returncode == 0, stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["complete"] is True and s["timing"]["deadline_misses"] == 0

@@ -7,11 +7,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import yaml
-from conftest import processes_named
+from conftest import processes_named, up_while
 
 from ecusim import testing
 
@@ -31,24 +30,8 @@ def _scenario(tmp_path: Path, **changes) -> Path:
 
 def _up_and(tmp_path: Path, scenario: Path, act, *extra: str) -> tuple[subprocess.CompletedProcess, dict]:
     """``ecu-sim up``; once the plant runs, ``act()``; the finished process and summary.json."""
-    out = tmp_path / "up"
-    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(scenario), "--out", str(out), "--port", "0",
-                           "--no-figures", "--quiet", *extra], cwd=ROOT, stdout=subprocess.PIPE,
-                          stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 30
-        while not processes_named("ecu-sim-plant") and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert processes_named("ecu-sim-plant"), "the run did not start"
-        time.sleep(0.3)
-        act()
-        stdout, stderr = up.communicate(timeout=60)
-    finally:
-        if up.poll() is None:
-            up.kill()
-            up.communicate()
-    return subprocess.CompletedProcess(up.args, up.returncode, stdout, stderr), \
-        json.loads((out / "summary.json").read_text())
+    proc = up_while(scenario, tmp_path / "up", act, *extra)
+    return proc, json.loads((tmp_path / "up" / "summary.json").read_text())
 
 
 def test_a_killed_hub_is_named_as_what_failed(tmp_path, no_orphans):

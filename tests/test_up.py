@@ -12,7 +12,7 @@ import can
 import cantools
 import pytest
 import yaml
-from conftest import default_sigint, processes_named
+from conftest import default_sigint, processes_named, up_while
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "platoon.dbc"
@@ -120,23 +120,15 @@ def test_outage_switches_mode_in_status_frames_events_and_trajectory(tmp_path, n
 def test_killed_ecu_ends_the_run_with_a_clear_report(tmp_path, no_orphans):
     sc = _scenario(tmp_path, duration=240.0)
     out = tmp_path / "up"
-    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(sc), "--out", str(out), "--port", "0",
-                           "--no-figures", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True)
-    try:
-        deadline = time.monotonic() + 30
-        while not processes_named("ecu-sim-plant") and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert processes_named("ecu-sim-plant"), "the run did not start"
-        time.sleep(0.5)
-        victims = processes_named("ecu-sim-ecu4")
+    victims: list[int] = []
+
+    def kill_ecu4() -> None:
+        victims.extend(processes_named("ecu-sim-ecu4"))
         assert len(victims) == 1
         os.kill(victims[0], signal.SIGKILL)
-        stdout, stderr = up.communicate(timeout=30)
-    finally:
-        if up.poll() is None:
-            up.kill()
-            up.communicate()
+
+    up = up_while(sc, out, kill_ecu4, settle_s=0.5, timeout=30)
+    stderr = up.stderr
     assert up.returncode == 1
     assert f"ecu4 (pid {victims[0]}) was killed by SIGKILL" in stderr
     assert "Traceback" not in stderr
