@@ -53,9 +53,11 @@ from pathlib import Path
 import can
 import cantools
 
+from bus.protocol import BITRATE
+
 log = logging.getLogger(__name__)
 
-DEFAULT_BITRATE = 500_000
+DEFAULT_BITRATE = BITRATE  # a DBC without a bus bitrate: the step protocol's
 DEFAULT_THRESHOLD = 80.0
 STUFFING_MODES = ("worst", "max", "exact", "none")
 STUFFING_LABEL = {
