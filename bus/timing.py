@@ -20,9 +20,9 @@ from bus.protocol import counter_lag, counter_of
 @dataclass(frozen=True)
 class Lockstep:
     name = "lockstep"
-    realtime = False
-    #: a command still missing when the step ends is not a deadline miss (the plant waited for it)
-    deadlines = False
+    #: steps are not paced by the wall clock: a command still missing when the step ends is not a
+    #: deadline miss (the plant waited for it), and bus load is a matter of simulated time
+    wall_clock = False
     #: the ECU answers every step (nothing queues up but after a hang, which ``resume`` handles)
     newest_only = False
     #: the channel decides a step when every expected BSM is in
@@ -47,9 +47,9 @@ class Realtime:
 
     period_s: float
     name = "realtime"
-    realtime = True
-    #: a command still missing when the step ends missed its deadline
-    deadlines = True
+    #: steps are paced by the wall clock: a command still missing when the step ends missed its
+    #: deadline, and bus load is measured over wall time
+    wall_clock = True
     newest_only = True
 
     @property

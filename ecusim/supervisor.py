@@ -570,7 +570,7 @@ class Supervisor:
             summary["run"]["hub"]["dropped"] = sum(c.get("dropped", 0) for c in st.get("channels", {}).values())
         log_path = self.folder / "bus.log"
         if log_path.is_file():
-            lockstep = not params.timing(self.sc).realtime
+            lockstep = not params.timing(self.sc).wall_clock
             sim = summary.get("sim_time_s") if lockstep else None
             summary["bus"] = roles.bus_summary(log_path, self.codec, sim)
         if errors:
