@@ -23,7 +23,7 @@ import numpy as np
 
 from bus import loss
 from bus.codec import Codec
-from bus.core import REFUSED_END, REFUSED_LENGTH, REFUSED_STEP, FrameCore
+from bus.core import REFUSED_LENGTH, FrameCore
 from bus.errors import CodecError
 from bus.protocol import END_OF_RUN, counter_of
 from bus.timing import Lockstep, Timing
@@ -121,14 +121,9 @@ class ChannelCore(FrameCore):
         except CodecError:
             self.refuse(REFUSED_LENGTH)
             return []
-        if k == END_OF_RUN:
-            if self.steps is not None and self.last_sync != self.steps - 1:
-                self.refuse(REFUSED_END)  # an end before the last step is not the plant's
-                return []
-        elif (self.steps is not None and k >= self.steps) or (
-                self.last_sync is not None
-                and not self.timing.next_step(k, self.last_sync, frame.timestamp - self.sync_stamp)):
-            self.refuse(REFUSED_STEP)  # a repeat, an old step or a jump ahead: not the step clock's
+        why = self.refused_sync(k, self.last_sync, frame.timestamp)
+        if why is not None:
+            self.refuse(why)
             return []
         if k != END_OF_RUN:
             self.sync_stamp = frame.timestamp

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import can
 
+from bus.protocol import END_OF_RUN
+from bus.timing import Timing
+
 #: why a frame was refused (summary.json ``refused_frames``)
 REFUSED_LENGTH = "length"  # its data length is not the DBC's for its ID
 REFUSED_VALUE = "value"  # a signal holds a value its code table does not have
@@ -27,6 +30,11 @@ class FrameCore:
     ended: bool = False
     #: s of wall clock the shell holds back all but the last of the frames just returned
     delay_s: float = 0.0
+    #: the step clock's timing, and the run's length (None: unknown)
+    timing: Timing
+    steps: int | None = None
+    #: the bus stamp of the last SIM_Sync taken
+    sync_stamp: float = 0.0
 
     def __init__(self) -> None:
         self.refused: dict[str, int] = {}
@@ -36,6 +44,19 @@ class FrameCore:
 
     def handle(self, frame: can.Message) -> list[can.Message]:
         raise NotImplementedError
+
+    def refused_sync(self, k: int, last: int | None, stamp: float) -> str | None:
+        """Why SIM_Sync(k), stamped ``stamp``, after SIM_Sync(last) (None: none taken since the
+        start or a cut connection) is not the step clock's: REFUSED_END, REFUSED_STEP, or None
+        to take it. An end of run counts only after the run's last step; a step must be the
+        timing's next tick, within the run."""
+        if k == END_OF_RUN:
+            return None if self.steps is None or last == self.steps - 1 else REFUSED_END
+        if self.steps is not None and k >= self.steps:
+            return REFUSED_STEP
+        if last is not None and not self.timing.next_step(k, last, stamp - self.sync_stamp):
+            return REFUSED_STEP  # a repeat, an old step or a jump ahead
+        return None
 
     def bus_off(self) -> None:
         """The connection was cut: what was received and not yet used is gone with it."""

@@ -19,7 +19,7 @@ from typing import Protocol
 import can
 
 from bus.codec import Codec
-from bus.core import REFUSED_DUPLICATE, REFUSED_END, REFUSED_LENGTH, REFUSED_STEP, FrameCore
+from bus.core import REFUSED_DUPLICATE, REFUSED_LENGTH, FrameCore
 from bus.errors import CodecError
 from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, STEP_LOW_MASK, TRANSFER
 from bus.timing import Lockstep, Timing
@@ -126,17 +126,13 @@ class EcuCore(FrameCore):
             self.refuse(REFUSED_LENGTH)
             return []
         if fid == self.id_sync:
-            if k == END_OF_RUN:
-                if self.steps is None or self.last_step == self.steps - 1:
-                    self.ended = True
-                else:  # an end before the last step is not the plant's
-                    self.refuse(REFUSED_END)
-                return []
             k = int(k)
-            if (self.steps is not None and k >= self.steps) or (
-                    self.last_step is not None
-                    and not self.timing.next_step(k, self.last_step, frame.timestamp - self.sync_stamp)):
-                self.refuse(REFUSED_STEP)  # a repeat, an old step or a jump ahead: not the step clock's
+            why = self.refused_sync(k, self.last_step, frame.timestamp)
+            if why is not None:
+                self.refuse(why)
+                return []
+            if k == END_OF_RUN:
+                self.ended = True
                 return []
             self.sync_stamp = frame.timestamp  # (V2V ages are taken from it)
             return self.step(k)
