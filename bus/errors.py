@@ -85,6 +85,12 @@ class OutputError(RunError):
         self.summary = summary
 
 
+def os_reason(exc: BaseException) -> str:
+    """What went wrong, in a few words: an OSError's strerror ("No space left on device"), else
+    the message, else the exception's name."""
+    return (exc.strerror if isinstance(exc, OSError) and exc.strerror else None) or str(exc) or type(exc).__name__
+
+
 def exit_status(exc: BaseException) -> int | None:
     """The exit status for an error that ends a command, None for an unexpected one."""
     if isinstance(exc, EcuSimError):

@@ -45,7 +45,7 @@ from bus.cli_common import (
     report_error,
     shutdown_quietly,
 )
-from bus.errors import OutputError
+from bus.errors import OutputError, os_reason
 
 TOOL = "record"
 
@@ -68,7 +68,7 @@ class Recorder:
         try:
             self.writer = can.CanutilsLogWriter(str(self.path), channel=channel, append=append)
         except (OSError, ValueError) as exc:
-            raise OutputError(f"cannot write {self.path}: {_reason(exc)}", self.path) from None
+            raise OutputError(f"cannot write {self.path}: {os_reason(exc)}", self.path) from None
         self.frames = 0
         self.stop_reason: str | None = None
         #: the write error that stopped the recorder (every later write raises it again)
@@ -90,7 +90,7 @@ class Recorder:
 
     def _abandon(self, exc: OSError) -> None:
         """After a write error: close the file without the unwritten rest, cut a partial last line."""
-        self.error = OutputError(f"cannot write {self.path}: {_reason(exc)}; {self.frames} frames kept", self.path)
+        self.error = OutputError(f"cannot write {self.path}: {os_reason(exc)}; {self.frames} frames kept", self.path)
         self.stop_reason = str(self.error)
         file = self.writer.file
         with contextlib.suppress(Exception):  # its flush fails again; the descriptor is closed anyway
@@ -148,10 +148,6 @@ class Recorder:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _reason(exc: BaseException) -> str:
-    return (exc.strerror if isinstance(exc, OSError) and exc.strerror else None) or str(exc) or type(exc).__name__
 
 
 def _cut_partial_line(path: Path, tail: int = 4096) -> None:

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from bus.errors import OutputError
+from bus.errors import OutputError, os_reason
 from bus.protocol import FAULT, MODE_NAMES, NO_STATUS, Mode
 from ecusim.faults import FaultPlan, describe
 from ecusim.result import RunResult
@@ -123,16 +123,12 @@ def trajectory_csv(r: RunResult) -> str:
     return ",".join(TRAJECTORY_COLUMNS) + "\n" + "".join(",".join(row) + "\n" for row in rows)
 
 
-def _reason(exc: BaseException) -> str:
-    return (exc.strerror if isinstance(exc, OSError) and exc.strerror else None) or type(exc).__name__
-
-
 def make_folder(folder: Path) -> None:
     """Create the run folder (and its parents); OutputError naming it if that fails."""
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise OutputError(f"cannot create run folder {folder}: {_reason(exc)}", folder) from None
+        raise OutputError(f"cannot create run folder {folder}: {os_reason(exc)}", folder) from None
 
 
 def write_atomic(path: Path, text: str | Callable[[], str]) -> None:
@@ -148,7 +144,7 @@ def write_atomic(path: Path, text: str | Callable[[], str]) -> None:
     except OSError as exc:
         with contextlib.suppress(OSError):
             tmp.unlink()
-        raise OutputError(f"cannot write {path}: {_reason(exc)}", path) from None
+        raise OutputError(f"cannot write {path}: {os_reason(exc)}", path) from None
 
 
 def append_lines(path: Path, lines: Iterable[str]) -> None:
@@ -159,7 +155,7 @@ def append_lines(path: Path, lines: Iterable[str]) -> None:
         if path.is_file():
             old = path.read_text()
     except OSError as exc:
-        raise OutputError(f"cannot read {path}: {_reason(exc)}", path) from None
+        raise OutputError(f"cannot read {path}: {os_reason(exc)}", path) from None
     write_atomic(path, old + "".join(line if line.endswith("\n") else line + "\n" for line in lines))
 
 
@@ -224,7 +220,7 @@ def write_figures_safely(r: RunResult, folder: Path, s: dict) -> list[Path]:
             out.append(folder / p.name)
     except OSError as exc:
         where = exc.filename if isinstance(exc.filename, str) else f"the figures into {folder}"
-        error = f"cannot write {where}: {_reason(exc)}"
+        error = f"cannot write {where}: {os_reason(exc)}"
         mark_incomplete(folder, s, error)
         raise OutputError(error, folder) from None
     finally:
