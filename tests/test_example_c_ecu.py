@@ -274,7 +274,7 @@ def _lines(stream, sink: list[str]) -> None:
         sink.append(line)
 
 
-def test_c_ecu_as_vehicle_3_of_a_lockstep_run(acc_ecu, db, tmp_path):
+def test_c_ecu_as_vehicle_3_of_a_lockstep_run(acc_ecu, db, tmp_path, no_orphans):
     duration, dt = 60.0, 0.1
     steps = round(duration / dt)
     sc = _scenario(tmp_path, duration)
@@ -299,7 +299,11 @@ def test_c_ecu_as_vehicle_3_of_a_lockstep_run(acc_ecu, db, tmp_path):
         host, port, channel = match.groups()
         ecu = subprocess.Popen([str(acc_ecu), "--host", host, "--port", port, "--channel", channel,
                                 "--vehicle", str(VEHICLE)], stderr=subprocess.PIPE, text=True)
-        assert up.wait(90) == 0, "".join(stdout) + "".join(stderr)
+        deadline = time.monotonic() + 90
+        while up.poll() is None and time.monotonic() < deadline:
+            assert ecu.poll() in (None, 0), f"the C ECU failed: {ecu.stderr.read() if ecu.stderr else ''}"
+            time.sleep(0.05)
+        assert up.poll() == 0, "".join(stdout) + "".join(stderr)
         assert ecu.wait(10) == 0
         ecu_log = ecu.stderr.read() if ecu.stderr else ""
     finally:
