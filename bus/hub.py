@@ -94,7 +94,7 @@ import socket
 import struct
 import termios
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, TypeAlias, cast
 
 import can
@@ -787,6 +787,10 @@ class _Client(asyncio.BufferedProtocol):
 # ----------------------------------------------------------------------------- the hub
 
 
+#: Hub(on_open=...): (channel, client address, hub address) of a client that opened a channel
+OnOpen = Callable[[str, tuple[str, int], tuple[str, int]], None]
+
+
 class Hub:
     """The socketcand-protocol hub: ``await start()``, ``port``, ``stats()``, ``await stop()``.
 
@@ -804,7 +808,7 @@ class Hub:
                  max_pending: int = MAX_PENDING, fair_rate: float = FAIR_RATE, fair_burst: float = FAIR_BURST,
                  fair_queue: int = FAIR_QUEUE,
                  lag_grace: float = LAG_GRACE, sndbuf: int = SNDBUF, same_user: bool = True,
-                 medium: MediumConfig | None = None):
+                 medium: MediumConfig | None = None, on_open: OnOpen | None = None):
         check_host(host, allow_remote)
         self.allow = parse_allow_list(allow_remote)
         self.host = host
@@ -823,6 +827,8 @@ class Hub:
         self.uid: int | None = os.geteuid() if same_user else None
         #: every channel's CAN medium (bus.hub_medium); None: the ideal medium
         self.medium = medium
+        #: told of every client that opened a channel: (channel, the client's address, the hub's)
+        self.on_open = on_open
         self.malformed = self.kicked = self.clients_total = 0
         self.refused = self.timed_out = self.evicted = self.echo_dropped = self.accept_errors = 0
         self.throttled = self.error_frames = 0
@@ -1038,6 +1044,8 @@ class Hub:
         ch.clients_total += 1
         c.channel = ch
         self._pending.pop(c, None)
+        if self.on_open is not None and c.peer_addr is not None and c.local_addr is not None:
+            self.on_open(name, c.peer_addr, c.local_addr)
         return True
 
     def _subscribe(self, c: _Client) -> None:

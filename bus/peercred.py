@@ -14,10 +14,12 @@ columns: ``local_address rem_address ... tx_queue:rx_queue ... uid``).
 from __future__ import annotations
 
 import ipaddress
+import os
 import socket
 import struct
+from collections.abc import Iterable
 
-__all__ = ["PeerSocket", "peer_socket"]
+__all__ = ["PeerSocket", "owning_pid", "peer_socket", "socket_inode"]
 
 NETLINK_SOCK_DIAG = 4
 SOCK_DIAG_BY_FAMILY = 20
@@ -94,3 +96,38 @@ def peer_socket(peer: tuple[str, int], local: tuple[str, int]) -> PeerSocket | N
         except OSError:
             _netlink_ok = False  # no sock_diag in this kernel (or not allowed): the /proc tables
     return _proc(peer, local)
+
+
+def socket_inode(addr: tuple[str, int], remote: tuple[str, int]) -> int | None:
+    """The inode of the TCP socket at ``addr`` connected to ``remote`` (from ``/proc/net/tcp`` /
+    ``tcp6``), or None if there is none (or it is closed): with :func:`owning_pid`, which process
+    made a connection."""
+    path = "/proc/net/tcp6" if _family(addr[0]) == socket.AF_INET6 else "/proc/net/tcp"
+    want_local, want_remote = _proc_addr(*addr), _proc_addr(*remote)
+    try:
+        with open(path, encoding="ascii") as f:
+            next(f, None)
+            for line in f:
+                cols = line.split()
+                if len(cols) > 9 and cols[1] == want_local and cols[2] == want_remote:
+                    return int(cols[9]) or None  # 0: closed, no process holds it (TIME_WAIT)
+    except OSError:
+        return None
+    return None
+
+
+def owning_pid(inode: int, pids: Iterable[int]) -> int | None:
+    """Which of ``pids`` holds socket ``inode`` open (its ``/proc/PID/fd`` links), or None."""
+    want = f"socket:[{inode}]"
+    for pid in pids:
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                if os.readlink(f"/proc/{pid}/fd/{fd}") == want:
+                    return pid
+            except OSError:
+                continue
+    return None

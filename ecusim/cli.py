@@ -64,7 +64,27 @@ def _headline(s: dict) -> str:
     return (f"{s['steps']} steps ({s['sim_time_s']:.1f} s simulated) in {s['wall_time_s']:.2f} s wall, "
             f"{s['real_time_factor']:.0f}x real time; last follower: spacing error max "
             f"{last['spacing_error_max_abs_m']:.2f} m, std {last['spacing_error_std_m']:.3f} m; "
-            f"min gap {worst_gap:.2f} m; collisions {s['collisions']}" + _timing_line(s) + _fault_line(s))
+            f"min gap {worst_gap:.2f} m; collisions {s['collisions']}" + _timing_line(s) + _fault_line(s)
+            + _external_line(s))
+
+
+def _external_line(s: dict) -> str:
+    ext = s.get("external")
+    if not ext:
+        return ""
+    steps, late = s["steps"], ext.get("late") or {}
+    fs = {v["vehicle"]: v for v in (s.get("failsafe") or {}).get("vehicles", [])}
+    parts = []
+    for node in ext["nodes"]:
+        part = f"{node}: answered {steps - late.get(node, 0)} of {steps} steps in time"
+        if node != "channel":
+            v = fs.get(int(node[3:]), {})
+            if v.get("fallback_decel"):
+                part += ", the plant's fallback braked"
+            elif v.get("command_missing"):
+                part += ", the plant held its command"
+        parts.append(part)
+    return "\ndevice under test " + "; ".join(parts)
 
 
 def _timing_line(s: dict) -> str:
@@ -114,7 +134,7 @@ def cmd_twin(args: argparse.Namespace, note: str | None = None) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    sc = with_overrides(load_scenario(args.scenario), seed=args.seed, port=args.port)
+    sc = with_overrides(load_scenario(args.scenario), seed=args.seed, port=args.port, external=args.external or ())
     try:
         codec = params.load_codec(sc)
         params.start(sc)  # validate the leader profile and duration before starting processes
@@ -122,7 +142,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise ScenarioError(f"{args.scenario}: {exc}") from None
     folder = _run_folder(sc, args.out)
     live = sys.stderr.isatty() and not args.quiet
-    sup = Supervisor(sc, codec, folder, live=live, figures=not args.no_figures, timeout_s=args.timeout)
+    sup = Supervisor(sc, codec, folder, live=live, figures=not args.no_figures, timeout_s=args.timeout,
+                     announce=lambda line: print(line, flush=True))
     status, reason = sup.run()
     print(f"run folder: {folder}")
     s: dict[str, Any] = sup.summary
@@ -224,6 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, help="hub port (default: the scenario's, else 29536; 0 = any free port)")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds (default 600)")
     p.add_argument("-q", "--quiet", action="store_true", help="no live progress display")
+    p.add_argument("--external", action="append", metavar="NODE",
+                   help="leave NODE (ecu<i> or channel) to a device under test that connects from outside "
+                        "(repeatable; docs/device-under-test.md)")
     p.set_defaults(func=cmd_up)
     p = sub.add_parser("twin", help="run a scenario in one process, without a bus")
     run_options(p)

@@ -12,8 +12,10 @@ shell hands it the :class:`plant.node.PlantStepper` and the bus.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import cast
 
 import can
@@ -36,10 +38,24 @@ class EndRequested(Exception):
     """The supervisor (a test) ended the run at a pause."""
 
 
+@dataclass(frozen=True)
+class Outside:
+    """Lockstep with outside nodes (ecusim.external): the followers whose ECU is outside, whether the
+    channel is, and the wall-clock time after SIM_Sync their answers are waited for."""
+
+    vehicles: tuple[int, ...] = ()
+    channel: bool = False
+    answer_timeout_s: float = 1.0
+
+    def __bool__(self) -> bool:
+        return bool(self.vehicles) or self.channel
+
+
 class LockstepDriver:
     def __init__(self, step_timeout: float, control: Control | None, plan: FaultPlan, pauses: set[int],
-                 report: Report) -> None:
+                 report: Report, outside: Outside = Outside()) -> None:
         self.step_timeout, self.control, self.plan, self.report = step_timeout, control, plan, report
+        self.outside = outside
         #: steps before which the plant waits for the supervisor (process faults, a test's stops)
         self.pauses = set(pauses) | plan.process_edges()
 
@@ -65,18 +81,37 @@ class LockstepDriver:
             elif op == "end":
                 raise EndRequested(f"ended by the supervisor at step {k}")
 
+    def _check_silence(self, stepper: PlantStepper) -> None:
+        """An outside node late for as long as a built-in one may be silent (``step_timeout``) ends
+        the run, as a step timeout does."""
+        limit = max(1, math.ceil(self.step_timeout / self.outside.answer_timeout_s))
+        for node, (k, row) in stepper.late_row.items():
+            if k == stepper.k and row >= limit:
+                raise StepTimeout(f"device under test {node}: no answer to the last {row} steps "
+                                  f"({self.outside.answer_timeout_s:g} s each), step {stepper.k}")
+
     def drive(self, stepper: PlantStepper, bus: can.BusABC, on_step: OnStep) -> None:
-        recv, send, handle, control = bus.recv, sender(bus), stepper.handle, self.control
+        recv, send, handle, control, outside = bus.recv, sender(bus), stepper.handle, self.control, self.outside
         while not stepper.done:
             if control is not None and stepper.k in self.pauses:
                 self._pause(stepper, control)
             send(stepper.begin())
-            deadline = time.monotonic() + self.step_timeout
+            now = time.monotonic()
+            deadline = now + self.step_timeout
+            # outside nodes: past their answer time the step goes on without what they did not send
+            answer_by = now + outside.answer_timeout_s if outside else None
             while not stepper.complete:
-                remaining = deadline - time.monotonic()
+                now = time.monotonic()
+                if answer_by is not None and now >= answer_by:
+                    answer_by = None
+                    stepper.waive(list(outside.vehicles), outside.channel)
+                    self._check_silence(stepper)
+                    continue
+                remaining = deadline - now
                 if remaining <= 0:
                     raise StepTimeout(f"step {stepper.k}: no {stepper.missing()} within {self.step_timeout:g} s")
-                frame = recv(min(remaining, 0.5))
+                wait = min(remaining, 0.5) if answer_by is None else min(remaining, 0.5, max(0.0, answer_by - now))
+                frame = recv(wait)
                 if frame is not None:
                     handle(frame)
             stepper.finish()
@@ -168,13 +203,14 @@ Driver = LockstepDriver | BusLockstepDriver | RealtimeDriver
 
 def driver(timing: Timing, plan: FaultPlan, report: Report, *, step_timeout: float = 10.0, speedup: float = 1.0,
            control: Control | None = None, pauses: set[int] | frozenset[int] = frozenset(),
-           phases: tuple[int, int] | None = None) -> Driver:
+           phases: tuple[int, int] | None = None, outside: Outside = Outside()) -> Driver:
     """The step clock for this timing (the one place that picks by the timing's kind);
-    ``phases``: (period, sync) in bit times, for lockstep over the CAN medium."""
+    ``phases``: (period, sync) in bit times, for lockstep over the CAN medium; ``outside``: the
+    nodes connected from outside (lockstep waits for them only so long)."""
     if isinstance(timing, Realtime):
         return RealtimeDriver(timing, report, speedup)
     if isinstance(timing, BusLockstep):
         if phases is None:
             raise ValueError("lockstep over the CAN medium needs the step's phases")
         return BusLockstepDriver(phases[0], phases[1], step_timeout, control, plan, set(pauses), report)
-    return LockstepDriver(step_timeout, control, plan, set(pauses), report)
+    return LockstepDriver(step_timeout, control, plan, set(pauses), report, outside)

@@ -51,6 +51,7 @@ from ecusim.scenario import (
     V2VDelay,
     check_fault,
     check_overlaps,
+    external_target,
     parse_fault,
 )
 
@@ -126,6 +127,10 @@ class FaultPlan:
             check_overlaps([a.fault for a in self.faults] + [fault], self.dt, first_new=len(self.faults))
         except ValueError as exc:
             raise ScenarioError(f"fault: {exc}") from None
+        target = external_target(fault)
+        if target in self.sc.external.nodes:
+            raise ScenarioError(f"fault: {fault.kind} acts in {target}, which is external (the device under test "
+                                f"runs its own code)")
         return self._append(fault, now)
 
     def _append(self, fault: FaultConfig, now: int | None) -> Active:

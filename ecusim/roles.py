@@ -29,8 +29,8 @@ from bus.recorder import Recorder
 from bus.stats import DEFAULT_BITRATE, analyze_log, dbc_bitrate, frame_bits, message_names
 from bus.sysutil import REALTIME_PRIORITY, realtime_priority
 from ecu.node import EcuCore
-from ecusim import params
-from ecusim.clock import EndRequested, StepTimeout, driver
+from ecusim import external, params
+from ecusim.clock import EndRequested, Outside, StepTimeout, driver
 from ecusim.faults import FaultPlan, medium_node
 from ecusim.metrics import write_figures_safely, write_run
 from ecusim.proc import Stop
@@ -77,7 +77,10 @@ def run_channel(sc: Scenario, spec: BusSpec, codec: Codec, report: Report = prin
                 control: Control | None = None, injected: Injected = ()) -> int:
     timing, plan = params.timing(sc), plan_for(sc, injected)
     core = ChannelCore(codec, params.channel(sc), sc.platoon.followers, plan, timing, steps=params.steps(sc))
-    return serve(spec, core, timing, report, "channel", control, plan, deadline_s=timing.channel_deadline_s,
+    deadline_s = timing.channel_deadline_s
+    if deadline_s is None and external.vehicles(sc):  # lockstep: an outside ECU's BSM is waited for so long
+        deadline_s = sc.external.answer_timeout_s
+    return serve(spec, core, timing, report, "channel", control, plan, deadline_s=deadline_s,
                  medium=params.node_medium(sc, codec, medium_node("channel")))
 
 
@@ -117,8 +120,11 @@ def run_hub(host: str, port: int, report: Report = print_report, medium: MediumC
     if medium is not None and not medium.lockstep:
         realtime_priority("hub")
 
+    def on_open(channel: str, peer: tuple[str, int], local: tuple[str, int]) -> None:
+        report("client", channel=channel, peer=list(peer), local=list(local))
+
     async def serve_hub() -> None:
-        hub = Hub(host, port, medium=medium)
+        hub = Hub(host, port, medium=medium, on_open=on_open)
         try:
             await hub.start()
         except HubError as exc:
@@ -225,8 +231,9 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
     stepper = PlantStepper(codec, params.plant_params(sc), plan, timing)
     mp = params.medium(sc, codec)
     ph = None if mp is None else params.phases(sc, mp)
+    outside = Outside(tuple(external.vehicles(sc)), "channel" in sc.external.nodes, sc.external.answer_timeout_s)
     clock = driver(timing, plan, report, step_timeout=step_timeout, speedup=sc.timing.speedup, control=control,
-                   pauses=set(pauses), phases=None if ph is None else (ph.period, ph.sync))
+                   pauses=set(pauses), phases=None if ph is None else (ph.period, ph.sync), outside=outside)
     bus = open_bus(spec)
     listen(bus, stepper.listen)
     status, error = EXIT_OK, None
@@ -272,6 +279,13 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
         timing_summary = clock.summary(stepper)
         if timing_summary is not None:
             extra["timing"] = timing_summary
+        if outside:
+            late = dict(stepper.late_answers)  # lockstep: steps closed without their answers
+            for ev in stepper.events:  # real time: their commands that missed the deadline
+                if ev["event"] == "deadline_miss" and ev["vehicle"] in outside.vehicles:
+                    late[f"ecu{ev['vehicle']}"] = late.get(f"ecu{ev['vehicle']}", 0) + 1
+            extra["external"] = {"nodes": list(sc.external.nodes), "late_steps": sum(late.values()),
+                                 "late": {n: late.get(n, 0) for n in sc.external.nodes}}
         try:
             summary = write_run(result, folder, extra=extra)
             if figures and len(result.t):

@@ -520,6 +520,39 @@ class TimingConfig(_Strict):
     speedup: Annotated[float, _fin(hi=MAX_SPEEDUP, gt=0)] = 1.0
 
 
+MAX_CONNECT_TIMEOUT_S = 3600.0
+#: the nodes ``external:`` may name: the channel emulator and ECUs (``ecu<i>``)
+EXTERNAL_RE = r"channel|ecu[1-9]\d*"
+
+
+class ExternalConfig(_Strict):
+    """Nodes of the run that the supervisor does not start: devices under test, connected from
+    outside (docs/device-under-test.md). ``external: [ecu3]`` is short for ``{nodes: [ecu3]}``."""
+
+    nodes: Annotated[tuple[Annotated[str, Field(max_length=16)], ...], Field(max_length=64)] = ()
+    #: s the supervisor waits for the outside clients to connect before the run starts
+    connect_timeout_s: Annotated[float, _fin(hi=MAX_CONNECT_TIMEOUT_S, gt=0)] = 60.0
+    #: lockstep: wall-clock s after SIM_Sync(k) by which an outside node's answers must be in;
+    #: a step it misses is closed without them (the plant's command monitor takes over)
+    answer_timeout_s: Annotated[float, _fin(hi=MAX_TIMEOUT_S, gt=0)] = 1.0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _short(cls, data: Any) -> Any:
+        return {"nodes": data} if isinstance(data, (list, tuple)) else data
+
+    @field_validator("nodes")
+    @classmethod
+    def _unique(cls, nodes: tuple[str, ...]) -> tuple[str, ...]:
+        for n in nodes:
+            if not re.fullmatch(EXTERNAL_RE, n):
+                raise ValueError(f"{n!r} is not a node an outside device can be: channel or ecu<i>")
+        seen = [n for i, n in enumerate(nodes) if n in nodes[:i]]
+        if seen:
+            raise ValueError(f"{seen[0]} is named twice")
+        return nodes
+
+
 class Scenario(_Strict):
     #: a plain name (letters, digits, -, _, ., no leading dot): it names the run folder
     name: Annotated[str, Field(max_length=64, pattern=NAME_RE)] = "scenario"
@@ -535,6 +568,8 @@ class Scenario(_Strict):
     timing: TimingConfig = TimingConfig()
     faults: Annotated[tuple[FaultConfig, ...], Field(max_length=MAX_FAULTS)] = ()
     failsafe: FailSafeConfig = FailSafeConfig()
+    #: nodes connected from outside (devices under test), not started by ``ecu-sim up``
+    external: ExternalConfig = ExternalConfig()
     dbc: Path = Path("../dbc/platoon.dbc")
     #: relative to the working directory, and must stay under it (an explicit --out may go anywhere)
     output_dir: Path = Path("runs")
@@ -567,6 +602,7 @@ class Scenario(_Strict):
             if b.sync_offset + b.compute_delay >= self.dt:
                 raise ValueError(f"bus.sync_offset + bus.compute_delay ({b.sync_offset + b.compute_delay:g} s) must be "
                                  f"shorter than the step (dt = {self.dt:g} s)")
+        check_external(self)
         lead = self.leader.lead_in
         if lead is not None and abs(round(lead.duration / self.dt) * self.dt - lead.duration) > 1e-9:
             raise ValueError(f"leader.lead_in.duration: {lead.duration} s is not a whole number of steps "
@@ -625,6 +661,47 @@ def check_fault(f: FaultConfig, followers: int, timing: str, where: str = "fault
         m = re.fullmatch(r"ecu([1-9]\d*)", f.node or "")
         if f.node is not None and f.node not in ("plant", "channel") and (m is None or not 1 <= int(m.group(1)) <= n):
             raise ValueError(f"{where}.node: {f.node!r} is not plant, channel or ecu1..ecu{n}")
+
+
+def external_target(f: FaultConfig) -> str | None:
+    """The node that carries out fault ``f`` when it acts in a node other than the plant and the hub:
+    'ecu<i>' for a process fault or a frame fault on ECU i's frames, 'channel' for the V2V faults
+    and faults on the channel's process (None: the plant, the hub or the supervisor)."""
+    target = _process_target(f)
+    if target is not None:
+        return None if target == "babbler" else target
+    if f.kind in ("link_down", "v2v_blackout", "burst_loss", "v2v_delay"):
+        return "channel"
+    if f.kind in ("frame_corrupt", "frame_drop"):
+        base, _, i = f.message.rpartition("_")
+        return f"ecu{i}" if base != "V2V_BSM" or i != "0" else None
+    if f.kind == "bit_errors" and f.node not in (None, "plant"):
+        return f.node
+    return None
+
+
+def check_external(sc: Scenario) -> None:
+    """``external:`` names nodes that exist, on a bus an outside node can take part in, and no fault
+    that only a node the supervisor runs can carry out acts in one of them."""
+    ext = sc.external.nodes
+    if not ext:
+        return
+    n = sc.platoon.followers
+    for name in ext:
+        if name != "channel" and not 1 <= int(name[3:]) <= n:
+            raise ValueError(f"external: {name} does not exist (followers: {n}; nodes are channel, ecu1..ecu{n})")
+    if sc.bus.interface != "hub":
+        raise ValueError(f"external: outside nodes connect to the project's hub (bus.interface: hub), not to "
+                         f"{sc.bus.interface!r}")
+    if sc.bus.medium == "can" and sc.timing.mode == "lockstep":
+        raise ValueError("external: lockstep on the CAN medium needs every node to take part in the hub's "
+                         "simulated time, which a socketcand client does not: use timing.mode realtime or "
+                         "bus.medium: ideal")
+    for i, f in enumerate(sc.faults):
+        target = external_target(f)
+        if target in ext:
+            raise ValueError(f"faults.{i}: {f.kind} acts in {target}, which is external (the device under test "
+                             f"runs its own code): leave it out or run {target} built in")
 
 
 def _process_target(f: FaultConfig) -> str | None:
@@ -802,8 +879,19 @@ def load_scenario(path: str | Path) -> Scenario:
     return parse_scenario(read_yaml(path), path.parent, str(path))
 
 
-def with_overrides(sc: Scenario, *, seed: int | None = None, port: int | None = None) -> Scenario:
-    """The scenario with a command line's ``--seed`` / ``--port``, validated like the file's keys."""
+def with_overrides(sc: Scenario, *, seed: int | None = None, port: int | None = None,
+                   external: Iterable[str] = ()) -> Scenario:
+    """The scenario with a command line's ``--seed`` / ``--port`` / ``--external``, validated like
+    the file's keys."""
+    external = tuple(external)
+    if external:
+        nodes = [*sc.external.nodes, *(e for e in external if e not in sc.external.nodes)]
+        data = sc.model_dump()
+        data["external"] = {**data["external"], "nodes": nodes}
+        try:
+            sc = Scenario.model_validate(data)
+        except ValidationError as exc:
+            raise ScenarioError(f"--external: {_format_error(exc)}") from None
     try:
         if seed is not None:
             seed = TypeAdapter(Seed).validate_python(seed)

@@ -37,9 +37,9 @@ from typing import Any
 from bus.codec import Codec
 from bus.errors import BusError, OutputError, RunError
 from bus.factory import BusSpec, open_bus
-from bus.hub import DEFAULT_HOST, DEFAULT_PORT, check_host
+from bus.hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, check_host
 from bus.stats import frame_bits
-from ecusim import params, roles
+from ecusim import external, params, roles
 from ecusim.faults import MEDIUM_KINDS, FaultPlan, describe
 from ecusim.metrics import append_lines, make_folder, write_summary
 from ecusim.proc import Stop, die_with_parent, set_process_name, stop_on_signals
@@ -124,7 +124,10 @@ class RunFailed(RunError):
 
 class Supervisor:
     def __init__(self, sc: Scenario, codec: Codec, folder: Path, *, live: bool = False, figures: bool = True,
-                 timeout_s: float = 600.0, start_timeout_s: float = 30.0, step_timeout_s: float = 10.0) -> None:
+                 timeout_s: float = 600.0, start_timeout_s: float = 30.0, step_timeout_s: float = 10.0,
+                 announce: Callable[[str], None] | None = None) -> None:
+        """``announce``: where the lines for the user of outside nodes go (what to connect to, who
+        connected); default: the log."""
         self.sc, self.codec, self.folder = sc, codec, folder
         self.live, self.figures = live, figures
         self.timeout_s, self.start_timeout_s, self.step_timeout_s = timeout_s, start_timeout_s, step_timeout_s
@@ -139,6 +142,9 @@ class Supervisor:
         self.clock: tuple[float, float] | None = None  # real time: the plant's (t0, period)
         self.done_edges: set[tuple[int, str]] = set()
         self.status: int | None = None
+        self.announce = announce or (lambda line: log.info("%s", line))
+        self.opens: list[dict] = []  # the hub's reports of clients that opened a channel, not yet looked at
+        self.outside: list[str] = []  # the outside clients that connected (address, process)
 
     # ---- processes -----------------------------------------------------------------------
 
@@ -210,6 +216,8 @@ class Supervisor:
                 self.display.bus(msg)
         elif ev == "cpu":
             node.cpu_s = msg["user_s"] + msg["system_s"]
+        elif ev == "client":
+            self.opens.append(msg)
         if ev in ("exit", "crash", "done"):
             node.last = {**node.last, **msg}
 
@@ -269,6 +277,38 @@ class Supervisor:
                 raise RunFailed(f"not ready within {self.start_timeout_s:g} s: {', '.join(slow)}")
             self._pump(0.1)
 
+    def _await_outside(self) -> None:
+        """Tell the user what the outside nodes need, then wait until as many clients as there are
+        outside nodes have opened the run's channel from processes that are not the run's own."""
+        sc, spec = self.sc, self.bus_cfg
+        host, port = spec.options.get("host", DEFAULT_HOST), int(spec.options["port"])
+        channel = spec.channel or DEFAULT_CHANNEL
+        for line in external.announcement(sc, self.codec, host, port, channel):
+            self.announce(line)
+        want, timeout = len(sc.external.nodes), sc.external.connect_timeout_s
+        deadline = time.monotonic() + timeout
+        while len(self.outside) < want:
+            own = [os.getpid(), *(n.proc.pid for n in self.nodes.values() if n.proc.pid is not None)]
+            opens, self.opens = self.opens, []
+            for msg in opens:
+                if msg.get("channel") != channel:
+                    continue
+                outside, who = external.is_outside(tuple(msg["peer"]), tuple(msg["local"]), own)
+                if outside:
+                    self.outside.append(who)
+                    self.announce(f"outside node connected: {who} ({len(self.outside)} of {want})")
+                    self.events.append({"t_wall": self._wall(), "event": "external_connected", "client": who})
+            if len(self.outside) >= want:
+                break
+            dead = [n for n in self.nodes.values() if n.exitcode is not None]
+            if dead:
+                raise RunFailed("while waiting for the outside nodes, " + self._exit_text(dead[0]))
+            if time.monotonic() > deadline:
+                names = ", ".join(sc.external.nodes)
+                raise RunFailed(f"external: {want - len(self.outside)} of {want} outside node(s) ({names}) did not "
+                                f"open {channel} on {host}:{port} within {timeout:g} s")
+            self._pump(0.1)
+
     def _exit_text(self, node: Node) -> str:
         code = node.exitcode
         how = (f"was killed by {signal.Signals(-code).name}" if code is not None and code < 0
@@ -301,10 +341,15 @@ class Supervisor:
             codec, cfg = self.codec, self.bus_cfg
             self._spawn("recorder", roles.run_recorder, sc, cfg, codec, self.folder / "bus.log")
             self._wait_ready(["recorder"])
-            self._spawn("channel", roles.run_channel, sc, cfg, codec)
+            ext = sc.external.nodes
+            if "channel" not in ext:
+                self._spawn("channel", roles.run_channel, sc, cfg, codec)
             for i in range(1, sc.platoon.followers + 1):
-                self._spawn(f"ecu{i}", roles.run_ecu, sc, i, cfg, codec)
+                if f"ecu{i}" not in ext:
+                    self._spawn(f"ecu{i}", roles.run_ecu, sc, i, cfg, codec)
             self._wait_ready(list(self.nodes))
+            if ext:
+                self._await_outside()
             self.plant = self._spawn("plant", roles.run_plant, sc, cfg, codec, self.folder,
                                      step_timeout=self.step_timeout_s, figures=self.figures,
                                      pauses=(0,) if hold else ())
@@ -415,6 +460,13 @@ class Supervisor:
         if expected and missed > self.MAX_MISSED_SHARE * expected:
             raise RunFailed(f"real time: {missed} of {expected} commands ({100 * missed / expected:.0f} %) missed "
                             f"their deadline (more than {100 * self.MAX_MISSED_SHARE:.0f} %)")
+        late = (s.get("external") or {}).get("late") or {}
+        steps = int(s.get("steps", 0))
+        for node, n in late.items():  # lockstep: an outside node that missed most steps' answer time
+            if steps and n > self.MAX_MISSED_SHARE * steps:
+                raise RunFailed(f"device under test {node}: {n} of {steps} steps ({100 * n / steps:.0f} %) closed "
+                                f"without its answers (answer time {self.sc.external.answer_timeout_s:g} s; more than "
+                                f"{100 * self.MAX_MISSED_SHARE:.0f} %)")
 
     def end_early(self) -> None:
         """At a pause: end the run here (the plant writes what ran)."""
@@ -593,6 +645,10 @@ class Supervisor:
         summary["refused_frames"] = refused
         if self.plan:
             summary["faults"] = describe(self.plan)
+        if self.sc.external.nodes:  # the devices under test: the plant's count of late steps, and who connected
+            ext = summary.setdefault("external", {"nodes": list(self.sc.external.nodes)})
+            ext["device_under_test"] = True
+            ext["connected"] = list(self.outside)
         if hub is not None and "stats" in hub.last:
             st = hub.last["stats"]
             keys = ("malformed", "kicked", "clients_total", "refused", "timed_out", "evicted", "throttled")

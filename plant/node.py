@@ -117,6 +117,8 @@ class PlantStepper:
         self.late_cmds = 0  # real time: commands that arrived after their step closed
         self.conflicts = 0  # valid commands of a step that already had one (not applied)
         self.misses = 0  # real time: (step, vehicle) commands missing at the deadline
+        self.late_answers: dict[str, int] = {}  # lockstep: steps closed without an outside node's answers
+        self.late_row: dict[str, tuple[int, int]] = {}  # node -> (last late step, late steps in a row)
         self.record = StepRecord(self.steps, n, self.links, T)
         self.refused: dict[str, int] = {}  # frames that could not be used, by reason (bus.core)
         self.limited = [False] * n  # per follower: the last command was clamped to the actuator limits
@@ -145,6 +147,7 @@ class PlantStepper:
         self.u: list[float | None] = [None] * self.n
         self.status_seen = 0
         self.chan_done = False
+        self.waived: set[int] = set()  # followers whose answers this step no longer waits for
         k, plan = self.core.k, self.plan
         # lockstep waits only for the frames that can come (the plan knows who is silent)
         self.expect_status = self.n if not plan else sum(not plan.ecu_silent(i, k) for i in range(1, self.n + 1))
@@ -218,9 +221,38 @@ class PlantStepper:
             k = self.core.k
             self.events.append({"t": round(k * self.T, 6), "step": k, "event": "frame_refused", "reason": reason})
 
+    def waive(self, vehicles: list[int], channel: bool) -> None:
+        """Lockstep with outside nodes: their answer time for step k is over. The step no longer waits
+        for what these followers' ECUs (and the channel, if ``channel``) have not sent; what they
+        send later this step is late. Each one still missing is an ``answer_late`` event."""
+        k = self.core.k
+        for i in vehicles:
+            missing = [name for name, gone in ((f"ECU_AccelCmd_{i}", self.u[i - 1] is None),
+                                               (f"ECU_Status_{i}", self.record.M[k, i] == LEADER_MODE)) if gone]
+            if missing and i not in self.waived:
+                self.waived.add(i)
+                if self.record.M[k, i] == LEADER_MODE and not (self.plan and self.plan.ecu_silent(i, k)):
+                    self.expect_status -= 1
+                self._late(f"ecu{i}", missing)
+        if channel and not self.chan_done and self.expect_chan:
+            self.expect_chan = False
+            self._late("channel", ["CHAN_Done"])
+
+    def _late(self, node: str, missing: list[str]) -> None:
+        k = self.core.k
+        self.late_answers[node] = self.late_answers.get(node, 0) + 1
+        last, row = self.late_row.get(node, (-2, 0))
+        self.late_row[node] = (k, row + 1 if last == k - 1 else 1)
+        self.events.append({"t": round(k * self.T, 6), "step": k, "event": "answer_late", "node": node,
+                            "missing": missing})
+
     def take_command(self, i: int, value: float, e2e_ok: bool, counter: int | None) -> None:
         """ECU_AccelCmd_i: applied if its E2E check passes and it is step k's (counter k mod 16)."""
         k = self.core.k
+        if i in self.waived:  # its answer time is over
+            if e2e_ok:
+                self.late_cmds += 1
+            return
         if e2e_ok and counter == counter_of(k):
             if self.u[i - 1] is None:
                 self.u[i - 1] = value
@@ -249,7 +281,7 @@ class PlantStepper:
         if s["Mode"] not in MODE_CHOICES:  # a value ECU_Status's Mode table does not have
             self.refuse(REFUSED_VALUE)
             return
-        if s["Step"] == k & STEP_LOW_MASK and rec.M[k, i] == LEADER_MODE and not (
+        if s["Step"] == k & STEP_LOW_MASK and rec.M[k, i] == LEADER_MODE and i not in self.waived and not (
                 self.plan and self.plan.ecu_silent(i, k)):
             rec.M[k, i] = s["Mode"]
             rec.AL[k, i] = s["Alpha"]
@@ -263,7 +295,8 @@ class PlantStepper:
     @property
     def complete(self) -> bool:
         return ((self.chan_done or not self.expect_chan) and self.status_seen >= self.expect_status
-                and (bool(self.plan) or None not in self.u))  # with faults a command may be lost
+                and (bool(self.plan) or None not in self.u  # with faults a command may be lost
+                     or all(i in self.waived for i, u in enumerate(self.u, start=1) if u is None)))
 
     def missing(self) -> str:
         """What step k still waits for (for a timeout report)."""

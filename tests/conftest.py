@@ -2,6 +2,7 @@
 
 import asyncio
 import os
+import re
 import select
 import signal
 import socket
@@ -222,3 +223,43 @@ def up_while(scenario, out, act, *extra: str, port: int = 0, settle_s: float = 0
             up.kill()
             up.communicate()
     return subprocess.CompletedProcess(up.args, up.returncode, stdout, stderr)
+
+
+CONNECT_RE = r"connect to socketcand (\S+):(\d+) channel (\S+)"
+
+
+def up_with_outside(scenario, out, start, *extra: str, timeout: float = 120.0,
+                    on_connected=None) -> tuple[subprocess.CompletedProcess, list[subprocess.Popen]]:
+    """``ecu-sim up SCENARIO`` (quiet, no figures, any free port) with outside nodes: on the first
+    ``connect to socketcand HOST:PORT channel CH`` line, ``start(host, port, channel)`` starts them
+    (a Popen or a list of them); ``on_connected(procs)`` runs once the supervisor saw them all. The
+    finished ``up`` and the outside processes (waited for, killed if they outlive ``timeout``)."""
+    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(scenario), "--out", str(out), "--port", "0",
+                           "--no-figures", "--quiet", *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    procs: list[subprocess.Popen] = []
+    lines = []
+    try:
+        deadline = time.monotonic() + timeout
+        assert up.stdout is not None
+        for line in up.stdout:
+            lines.append(line)
+            m = re.search(CONNECT_RE, line)
+            if m and not procs:
+                started = start(m.group(1), int(m.group(2)), m.group(3))
+                procs = list(started) if isinstance(started, (list, tuple)) else [started]
+            c = re.search(r"outside node connected: .*\((\d+) of (\d+)\)$", line.rstrip())
+            if c and c.group(1) == c.group(2) and on_connected is not None:
+                on_connected(procs)
+            if time.monotonic() > deadline:
+                break
+        up.wait(max(1.0, deadline - time.monotonic()))
+        for p in procs:
+            p.wait(max(1.0, deadline - time.monotonic()))
+        stderr = up.stderr.read() if up.stderr is not None else ""
+    finally:
+        for p in [up, *procs]:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return subprocess.CompletedProcess(up.args, up.returncode, "".join(lines), stderr), procs
