@@ -52,6 +52,8 @@ from ecusim.shell import (
 from plant.node import PlantStepper
 
 Injected = Iterable[tuple[FaultConfig | dict, int]]
+#: clients that opened a channel the hub reports to the supervisor (the run's own and outside nodes)
+MAX_OPEN_REPORTS = 256
 #: real time on the CAN medium: the plant's step clock runs at SCHED_FIFO just below the hub
 PLANT_PRIORITY = REALTIME_PRIORITY - 1
 
@@ -120,8 +122,14 @@ def run_hub(host: str, port: int, report: Report = print_report, medium: MediumC
     if medium is not None and not medium.lockstep:
         realtime_priority("hub")
 
+    opened = [0]
+
     def on_open(channel: str, peer: tuple[str, int], local: tuple[str, int]) -> None:
-        report("client", channel=channel, peer=list(peer), local=list(local))
+        # for the supervisor's wait for outside nodes; bounded, so that a flood of connections
+        # cannot fill the report pipe and block the hub
+        opened[0] += 1
+        if opened[0] <= MAX_OPEN_REPORTS:
+            report("client", channel=channel, peer=list(peer), local=list(local))
 
     async def serve_hub() -> None:
         hub = Hub(host, port, medium=medium, on_open=on_open)
