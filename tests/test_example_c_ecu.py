@@ -316,10 +316,7 @@ def test_c_ecu_as_vehicle_3_of_a_lockstep_run(acc_ecu, db, tmp_path, no_orphans)
     assert f"end of run after {steps} steps" in ecu_log
     ext = json.loads((out / "summary.json").read_text()).get("external")
     assert ext is not None and ext["nodes"] == [f"ecu{VEHICLE}"]
-    if "late_steps" in ext:
-        assert ext["late_steps"] == 0
-    if "late" in ext:
-        assert not any(ext["late"].values()), ext["late"]
+    assert ext["late_steps"] == 0 and ext["late"] == {f"ecu{VEHICLE}": 0}  # every step answered in time
     check_run(db, out, steps, dt)
 
 
