@@ -787,7 +787,7 @@ class _Client(asyncio.BufferedProtocol):
 # ----------------------------------------------------------------------------- the hub
 
 
-#: Hub(on_open=...): (channel, client address, hub address) of a client that opened a channel
+#: Hub(on_open=...): (channel, client address, hub address) of a client that opened a channel in rawmode
 OnOpen = Callable[[str, tuple[str, int], tuple[str, int]], None]
 
 
@@ -827,7 +827,8 @@ class Hub:
         self.uid: int | None = os.geteuid() if same_user else None
         #: every channel's CAN medium (bus.hub_medium); None: the ideal medium
         self.medium = medium
-        #: told of every client that opened a channel: (channel, the client's address, the hub's)
+        #: told of every client that opened a channel and asked for its frames (``< rawmode >``):
+        #: (channel, the client's address, the hub's)
         self.on_open = on_open
         self.malformed = self.kicked = self.clients_total = 0
         self.refused = self.timed_out = self.evicted = self.echo_dropped = self.accept_errors = 0
@@ -1044,14 +1045,14 @@ class Hub:
         ch.clients_total += 1
         c.channel = ch
         self._pending.pop(c, None)
-        if self.on_open is not None and c.peer_addr is not None and c.local_addr is not None:
-            self.on_open(name, c.peer_addr, c.local_addr)
         return True
 
     def _subscribe(self, c: _Client) -> None:
         ch = c.channel
         assert ch is not None  # rawmode comes after open
         ch.receivers = ch.receivers + [c]
+        if self.on_open is not None and c.peer_addr is not None and c.local_addr is not None:
+            self.on_open(ch.name, c.peer_addr, c.local_addr)  # from now on it gets every frame (held until ready)
 
     def _enqueue(self, ch: _Channel, sender: _Client | None, data: bytes, n: int, lines: list[bytes],
                  ids: list[bytes]) -> None:

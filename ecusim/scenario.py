@@ -672,9 +672,11 @@ def external_target(f: FaultConfig) -> str | None:
         return None if target == "babbler" else target
     if f.kind in ("link_down", "v2v_blackout", "burst_loss", "v2v_delay"):
         return "channel"
-    if f.kind in ("frame_corrupt", "frame_drop"):
+    if f.kind in ("frame_corrupt", "frame_drop"):  # the sender carries them out (docs/faults.md)
         base, _, i = f.message.rpartition("_")
-        return f"ecu{i}" if base != "V2V_BSM" or i != "0" else None
+        if base.startswith("PLANT_") or base == "V2V_BSM" and i == "0":
+            return None  # the plant's sensor frames and the leader's BSM
+        return f"ecu{i}"
     if f.kind == "bit_errors" and f.node not in (None, "plant"):
         return f.node
     return None

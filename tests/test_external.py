@@ -82,7 +82,9 @@ def test_external_is_refused_where_it_cannot_take_part():
     # ... but the same faults on built-in nodes are fine, and so are the plant's
     parse_scenario(_data(external=["ecu4"], faults=[crash, drop, link]), ROOT / "scenarios")
     radar = {"kind": "radar_dropout", "vehicle": 3, "start": 5.0, "duration": 1.0}
-    parse_scenario(_data(external=["ecu3"], faults=[radar]), ROOT / "scenarios")
+    ego = {"kind": "frame_drop", "message": "PLANT_Ego_3", "start": 5.0, "duration": 1.0}  # the plant sends it
+    leader = {"kind": "frame_corrupt", "message": "V2V_BSM_0", "start": 5.0, "duration": 1.0}
+    parse_scenario(_data(external=["ecu3"], faults=[radar, ego, leader]), ROOT / "scenarios")
 
 
 def test_a_fault_injected_into_an_outside_node_is_refused():
