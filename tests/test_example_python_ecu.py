@@ -110,16 +110,17 @@ def test_example_frames_equal_the_codecs():
         assert q(u) == codec.quantizer("ECU_AccelCmd_3", "AccelCmd")(u)
 
 
-@pytest.mark.parametrize("policy", ["dift", "fift"])
-def test_example_application_equals_ecu_logic(policy):
+@pytest.mark.parametrize(("policy", "discretisation"), [("dift", "exact"), ("fift", "exact"), ("dift", "literal")])
+def test_example_application_equals_ecu_logic(policy, discretisation):
     # the same random sequence of sensor frames (some lost, some invalid), V2V accelerations (some
     # missing) and applied accelerations (mostly the last command, sometimes not: a lost command)
     # through both; every output must be the same float
     codec = Codec.load(DBC)
     q = codec.quantizer("ECU_AccelCmd_3", "AccelCmd")
     w = {"CACC1": 0.8, "CACC2": 0.8, "CACC3": 0.9, "ACC": 1.45}
-    ref = EcuLogic(ControllerParams(policy=policy, L=7.0), FailSafeParams(), 3, q)
-    app = ex.Application(ex.ControllerParams(w=w, policy=policy, L=7.0), ex.FailSafeParams(), 3, q)
+    ref = EcuLogic(ControllerParams(policy=policy, discretisation=discretisation, L=7.0), FailSafeParams(), 3, q)
+    app = ex.Application(ex.ControllerParams(w=w, policy=policy, discretisation=discretisation, L=7.0),
+                         ex.FailSafeParams(), 3, q)
     rng = random.Random(3)
     x, v, faults = 0.0, 20.0, 0
     for k in range(3000):
