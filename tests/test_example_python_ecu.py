@@ -10,18 +10,16 @@ and the real hub and compare the run with the twin."""
 import importlib.util
 import json
 import os
-import queue
 import random
-import re
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import can
 import pytest
 import yaml
+from conftest import up_with_outside
 
 from bus.codec import Codec
 from bus.protocol import MODE_CHOICES
@@ -200,39 +198,6 @@ def test_example_takes_fresh_frames_and_refuses_what_the_built_in_ecu_refuses():
 # ---- over real processes ---------------------------------------------------------------------
 
 
-class Lines:
-    """A process's stdout lines, read by a thread (bounded waits without blocking on readline)."""
-
-    def __init__(self, proc: subprocess.Popen) -> None:
-        self.proc, self.q, self.seen = proc, queue.Queue(), []
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        for line in self.proc.stdout:
-            self.q.put(line)
-        self.q.put(None)
-
-    def wait_for(self, pattern: str, timeout: float) -> re.Match:
-        deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
-            try:
-                line = self.q.get(timeout=left)
-            except queue.Empty:
-                break
-            if line is None:
-                raise AssertionError(f"{self.proc.args[:4]} ended before {pattern!r}: {''.join(self.seen)}")
-            self.seen.append(line)
-            if m := re.search(pattern, line):
-                return m
-        raise AssertionError(f"no {pattern!r} within {timeout} s: {''.join(self.seen)}")
-
-
-def _start(cmd, procs):
-    p = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    procs.append(p)
-    return p, Lines(p)
-
-
 def _scenario(tmp_path, duration=None, faults=None):
     data = yaml.safe_load((ROOT / "scenarios" / "ngsim.yaml").read_text())
     data["leader"]["profile"] = str(ROOT / "scenarios" / "data" / "ngsim_i80_leader.csv")
@@ -247,43 +212,23 @@ def _scenario(tmp_path, duration=None, faults=None):
     return path
 
 
-def _run_with_example(scenario: Path, out: Path, vehicle: int, *example_args: str) -> subprocess.CompletedProcess:
-    """The platoon over the hub with the example as ECU ``vehicle``; every process killed at the end.
+def _run_with_example(scenario: Path, out: Path, vehicle: int, *example_args: str):
+    """`ecu-sim up SCENARIO --external ecu<vehicle>` with the example started on the supervisor's
+    `connect to socketcand HOST:PORT channel CH` line; up and the example must end well (the
+    end-of-run SIM_Sync ends the example). Every process is killed at the end (conftest)."""
 
-    TODO(lead): switch to `ecu-sim up SCENARIO --external ecu3 --port 0 --out DIR -q --no-figures`
-    once --external is on main: read up's stdout until `connect to socketcand (\\S+):(\\d+) channel
-    (\\S+)`, start the example with those values. Until then the nodes are started one by one
-    (`ecu-sim bus`, `ecu-sim node channel/ecu`, the example, then the plant, which steps the run)."""
-    procs: list[subprocess.Popen] = []
-    try:
-        hub, hub_lines = _start(CLI + ["bus", "--port", "0"], procs)
-        host, port = hub_lines.wait_for(r"socketcand hub on (\S+):(\d+)", 20).groups()
-        bus = ["--host", host, "--port", port]
-        followers = yaml.safe_load(scenario.read_text())["platoon"]["followers"]
-        nodes = [_start(CLI + ["node", "channel", str(scenario), *bus], procs)]
-        nodes += [_start(CLI + ["node", "ecu", str(scenario), "--vehicle", str(i), *bus], procs)
-                  for i in range(1, followers + 1) if i != vehicle]
-        example, example_lines = _start([sys.executable, str(EXAMPLE), *bus, "--channel", "vcan0",
-                                         "--vehicle", str(vehicle), "--stats", *example_args], procs)
-        for _, lines in nodes:
-            lines.wait_for(r'"event": "ready"', 30)
-        example_lines.wait_for(r"cacc_ecu: ECU \d+ on socketcand", 30)
-        plant = subprocess.run(CLI + ["node", "plant", str(scenario), "--out", str(out), *bus], cwd=ROOT, env=ENV,
-                               capture_output=True, text=True, timeout=120)
-        assert plant.returncode == 0, plant.stderr
-        # the plant's end-of-run SIM_Sync ends the example (exit 0)
-        _, err = example.communicate(timeout=20)
-        assert example.returncode == 0, err
-        return subprocess.CompletedProcess(example.args, example.returncode, "", err)
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-        for p in procs:
-            p.wait(10)
-            for stream in (p.stdout, p.stderr):
-                if stream is not None:
-                    stream.close()
+    def start(host, port, channel):
+        return subprocess.Popen([sys.executable, str(EXAMPLE), "--host", host, "--port", str(port),
+                                 "--channel", channel, "--vehicle", str(vehicle), "--stats", *example_args],
+                                cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    t0 = time.monotonic()
+    up, (example,) = up_with_outside(scenario, out, start, "--external", f"ecu{vehicle}", timeout=120)
+    wall = time.monotonic() - t0
+    _, err = example.communicate(timeout=10)
+    assert up.returncode == 0, up.stderr
+    assert example.returncode == 0, err
+    return up, err, wall
 
 
 def _twin(scenario: Path, out: Path) -> bytes:
@@ -299,44 +244,58 @@ def _modes(trajectory: bytes, vehicle: int) -> set[str]:
     return {r.split(",")[col] for r in rows[1:] if r.split(",")[1] == str(vehicle)}
 
 
+def _external(out: Path, steps: int, rejected: int = 0) -> dict:
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True and summary["steps"] == steps
+    assert summary["rejected_commands"] == rejected and summary["stale_commands"] == 0
+    ext = summary["external"]
+    assert ext["nodes"] == ["ecu3"] and ext["late_steps"] == 0 and ext["late"] == {"ecu3": 0}  # every step in time
+    assert len(ext["connected"]) == 1 and "ecu3" not in summary["run"]["processes"]
+    return summary
+
+
 def test_example_as_ecu3_gives_the_twins_trajectory(tmp_path):
     # the paper's run (scenarios/ngsim.yaml, the whole 240 s): the lossy channel takes ECU 3
     # through every mode, and every later follower depends on what it sent
     sc = _scenario(tmp_path)
-    ran = _run_with_example(sc, tmp_path / "up", 3)
+    up, err, wall = _run_with_example(sc, tmp_path / "up", 3)
     got = (tmp_path / "up" / "trajectory.csv").read_bytes()
     want = _twin(sc, tmp_path / "twin")
     assert _modes(want, 3) == {"CACC1", "CACC2", "CACC3", "ACC"}
     assert got == want
-    assert "end of run after 2400 steps" in ran.stderr
-    summary = json.loads((tmp_path / "up" / "summary.json").read_text())
-    assert summary["complete"] is True and summary["rejected_commands"] == 0 and summary["stale_commands"] == 0
-    # TODO(lead): with --external, also: summary["external"]["nodes"] == ["ecu3"] and
-    # summary["external"]["late_steps"] == 0 (ECU 3 answered every step in time)
+    assert "device under test ecu3: connect to socketcand 127.0.0.1:" in up.stdout
+    assert "device under test ecu3: answered 2400 of 2400 steps in time" in up.stdout
+    assert "end of run after 2400 steps; 0 V2V frames rejected" in err
+    _external(tmp_path / "up", 2400)
+    print(f"up with the example as ECU 3: {wall:.1f} s wall; {err.strip().splitlines()[-1]}")
 
 
 def test_example_fail_safe_rules_give_the_twins_trajectory(tmp_path):
-    # faults carried out by the plant, the channel and other ECUs, none by the example itself
-    # (frame and process faults on an external node's frames are refused): ECU 3 dead-reckons,
-    # goes to FAULT, brakes, ramps back (transfer), rejects corrupted and missing V2V
+    # faults carried out by the plant, the channel and other ECUs, none by the example itself (the
+    # supervisor refuses faults that act in an outside node): ECU 3 dead-reckons its radar, goes to
+    # FAULT and brakes, ramps back (transfer), rejects corrupted V2V, loses a link, takes noisy radar
     faults = [
         {"kind": "radar_dropout", "vehicle": 3, "start": 5.0, "duration": 2.0},  # hold, FAULT, transfer
-        {"kind": "frame_drop", "message": "PLANT_Ego_3", "start": 12.0, "duration": 1.0},  # ego hold, FAULT
         {"kind": "frame_corrupt", "message": "V2V_BSM_2", "start": 16.0, "duration": 1.0},  # E2E reject
         {"kind": "link_down", "src": 1, "dst": 3, "start": 18.0, "duration": 2.0},
         {"kind": "radar_noise", "vehicle": 3, "start": 22.0, "duration": 5.0},
-        {"kind": "frame_drop", "message": "PLANT_Radar_3", "start": 30.0, "duration": 0.3},  # hold only
+        {"kind": "radar_dropout", "vehicle": 3, "start": 30.0, "duration": 0.3},  # hold only
         {"kind": "frame_corrupt", "message": "ECU_AccelCmd_4", "start": 33.0, "duration": 0.5},
     ]
     sc = _scenario(tmp_path, duration=40.0, faults=faults)
-    _run_with_example(sc, tmp_path / "up", 3, "--L", "7")
+    _, err, _ = _run_with_example(sc, tmp_path / "up", 3, "--L", "7")
     got = (tmp_path / "up" / "trajectory.csv").read_bytes()
     want = _twin(sc, tmp_path / "twin")
     assert "FAULT" in _modes(want, 3)
     assert got == want
+    # V2V_BSM_2 corrupted for 10 steps: ECU 3 rejects its forward on each of them when delivered (the
+    # channel forwards it unchanged); the twin records one v2v_rejected event per step with a rejection
     events = [json.loads(line) for line in (tmp_path / "twin" / "events.jsonl").read_text().splitlines()]
-    ecu3 = {e["event"] for e in events if e.get("vehicle") == 3}
-    assert {"radar_hold_on", "ego_hold_on", "transfer_on", "transfer_off", "v2v_rejected"} <= ecu3
+    ecu3 = [e for e in events if e.get("vehicle") == 3]
+    assert {"radar_hold_on", "radar_hold_off", "transfer_on", "transfer_off"} <= {e["event"] for e in ecu3}
+    rejected = sum(e["frames"] for e in ecu3 if e["event"] == "v2v_rejected")
+    assert 0 < rejected <= 10 and f"{rejected} V2V frames rejected" in err
+    _external(tmp_path / "up", 400, rejected=5)  # ECU 4's corrupted commands, 0.5 s
 
 
 # ---- docs/device-under-test.md says what the DBC and the example say --------------------------
