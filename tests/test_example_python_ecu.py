@@ -281,6 +281,7 @@ def test_example_fail_safe_rules_give_the_twins_trajectory(tmp_path):
         {"kind": "radar_noise", "vehicle": 3, "start": 22.0, "duration": 5.0},
         {"kind": "radar_dropout", "vehicle": 3, "start": 30.0, "duration": 0.3},  # hold only
         {"kind": "frame_corrupt", "message": "ECU_AccelCmd_4", "start": 33.0, "duration": 0.5},
+        {"kind": "frame_drop", "message": "PLANT_Ego_3", "start": 36.0, "duration": 0.3},  # ego hold
     ]
     sc = _scenario(tmp_path, duration=40.0, faults=faults)
     _, err, _ = _run_with_example(sc, tmp_path / "up", 3, "--L", "7")
@@ -292,7 +293,8 @@ def test_example_fail_safe_rules_give_the_twins_trajectory(tmp_path):
     # channel forwards it unchanged); the twin records one v2v_rejected event per step with a rejection
     events = [json.loads(line) for line in (tmp_path / "twin" / "events.jsonl").read_text().splitlines()]
     ecu3 = [e for e in events if e.get("vehicle") == 3]
-    assert {"radar_hold_on", "radar_hold_off", "transfer_on", "transfer_off"} <= {e["event"] for e in ecu3}
+    assert {"radar_hold_on", "radar_hold_off", "ego_hold_on", "ego_hold_off", "transfer_on", "transfer_off"} <= {
+        e["event"] for e in ecu3}
     rejected = sum(e["frames"] for e in ecu3 if e["event"] == "v2v_rejected")
     assert 0 < rejected <= 10 and f"{rejected} V2V frames rejected" in err
     _external(tmp_path / "up", 400, rejected=5)  # ECU 4's corrupted commands, 0.5 s
