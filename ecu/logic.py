@@ -18,17 +18,24 @@ twin both step it, so a fault has the same effect in both.  The rules (docs/faul
   ``max_jerk * T`` per step, until it meets it (``Transfer`` flag).  In a
   fault-free run the two always agree and the controller's output is sent as is.
 * **V2V** frames are the controller's business: alpha and beta follow the
-  paper's switching rules (DIFT or FIFT).
+  paper's switching rules (DIFT or FIFT), or a plug-in's command (:mod:`ecu.plugin`).
+
+The control law is CACC-DIFT (:class:`ecu.controller.Controller`, from a
+:class:`ControllerParams`) or a plug-in (:class:`ecu.plugin.PluginLaw`, from a
+:class:`ecu.plugin.PluginSpec`); these rules wrap either.  A plug-in is also reset when the ECU
+enters FAULT (CACC-DIFT keeps its filter states, as it always has).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from bus.protocol import EGO_HOLD, FAULT, RADAR_HOLD, TRANSFER
 from ecu.controller import Controller, ControllerParams
+from ecu.plugin import V2V, PluginLaw, PluginSpec
 
 _SAME = 0.0005  # half a step of the 0.001 m/s^2 command resolution
 
@@ -58,11 +65,24 @@ def ramp(current: float, target: float, max_step: float) -> float:
 
 
 class EcuLogic:
-    """Follower ``vehicle``'s application: sensors in, command, mode and flags out."""
+    """Follower ``vehicle``'s application: sensors in, command, mode and flags out.
 
-    def __init__(self, params: ControllerParams, failsafe: FailSafeParams, vehicle: int,
+    Built from a :class:`ecu.plugin.PluginSpec` it is a :class:`PluginLogic`."""
+
+    def __new__(cls, params: ControllerParams | PluginSpec, *args: Any, **kwargs: Any) -> EcuLogic:
+        if cls is EcuLogic and isinstance(params, PluginSpec):
+            cls = PluginLogic
+        return super().__new__(cls)
+
+    def __init__(self, params: ControllerParams | PluginSpec, failsafe: FailSafeParams, vehicle: int,
                  quantize: Callable[[float], float] = float) -> None:
-        self.ctrl = Controller(params, vehicle)
+        #: a plug-in's law (None: CACC-DIFT); it takes the whole V2V frames (``step``'s ``v2v``)
+        self.plugin: PluginLaw | None = None
+        self.ctrl: Controller | PluginLaw
+        if isinstance(params, PluginSpec):
+            self.ctrl = self.plugin = PluginLaw(params, vehicle)
+        else:
+            self.ctrl = Controller(params, vehicle)
         self.vehicle = vehicle
         self.T = params.T
         self.fs = failsafe
@@ -78,10 +98,10 @@ class EcuLogic:
         self.fault = False
 
     def step(self, k: int, radar: tuple[float, float, int] | None, ego: tuple[float, float, float] | None,
-             a_pred1: float | None, a_pred2: float | None) -> EcuOutput:
+             a_pred1: float | None, a_pred2: float | None, v2v: Mapping[int, V2V] | None = None) -> EcuOutput:
         """One step. radar: (range, range rate, valid) received this step, or None;
         ego: (position, speed, applied acceleration of step k-1), or None; a_pred1/2 as for the
-        controller."""
+        controller; v2v: the delivered frames whole, by hop (only a plug-in reads them)."""
         if (radar is not None and ego is not None and radar[2] and not self.transfer and not self.fault
                 and self.u_sent is not None and abs(ego[2] - self.u_sent) <= _SAME):
             # the fault-free case: fresh sensors, the last command applied
@@ -92,6 +112,12 @@ class EcuLogic:
             self.ctrl.applied(u)
             self.u_sent = u
             return EcuOutput(u, int(out.mode), out.alpha, out.beta, out.e, 0, ego[0])
+        return self.general_step(k, radar, ego, a_pred1, a_pred2, v2v)
+
+    def general_step(self, k: int, radar: tuple[float, float, int] | None, ego: tuple[float, float, float] | None,
+                     a_pred1: float | None, a_pred2: float | None, v2v: Mapping[int, V2V] | None) -> EcuOutput:
+        """:meth:`step` by the rules above, whatever came (the fault-free case gives what the fast
+        path gives)."""
         T, flags = self.T, 0
         gap: float | None
         rate: float | None
@@ -134,6 +160,8 @@ class EcuLogic:
         have_pred2 = a_pred2 is not None
         if gap is None or v is None or rate is None or x is None:  # rate is None only with gap, x only with v
             # FAULT: no usable range or speed; brake comfortably to standstill
+            if not self.fault and self.plugin is not None:
+                self.plugin.reset()  # the fail-safe has taken over: the law's state is stale
             self.fault = True
             if v is None and self.ego_last is not None:
                 x, v = self.ego_last  # the estimate: never brake below standstill
@@ -152,6 +180,8 @@ class EcuLogic:
         if self.fault:
             self.fault = False
             self.transfer = True
+        if self.plugin is not None:
+            self.plugin.context(k, x, ref, v2v)
         out = self.ctrl.step(gap, rate, v, a_pred1, a_pred2)
         u = out.u
         if self.transfer:
@@ -164,3 +194,12 @@ class EcuLogic:
         self.ctrl.applied(u)
         self.u_sent = u
         return EcuOutput(u, int(out.mode), out.alpha, out.beta, out.e, flags, x)
+
+
+class PluginLogic(EcuLogic):
+    """The rules around a plug-in: every step by :meth:`EcuLogic.general_step` (CACC-DIFT's fast
+    path calls its controller directly), the plug-in given the step's context first."""
+
+    def step(self, k: int, radar: tuple[float, float, int] | None, ego: tuple[float, float, float] | None,
+             a_pred1: float | None, a_pred2: float | None, v2v: Mapping[int, V2V] | None = None) -> EcuOutput:
+        return self.general_step(k, radar, ego, a_pred1, a_pred2, v2v)

@@ -25,6 +25,7 @@ from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, STEP_LOW_MASK, TRANSF
 from bus.timing import Lockstep, Timing
 from ecu.controller import ControllerParams
 from ecu.logic import EcuLogic, FailSafeParams
+from ecu.plugin import V2V, PluginSpec
 
 log = logging.getLogger(__name__)
 
@@ -48,12 +49,13 @@ class _Rx:
     counter: int | None
     ok: bool
     stamp: float  # bus timestamp of the frame
+    position: float = 0.0  # the BSM's Position (a plug-in reads it)
 
 
 class EcuCore(FrameCore):
     """Follower ``vehicle``'s ECU: decodes its frames by DBC name, runs the controller."""
 
-    def __init__(self, codec: Codec, params: ControllerParams, vehicle: int, timing: Timing = LOCKSTEP,
+    def __init__(self, codec: Codec, params: ControllerParams | PluginSpec, vehicle: int, timing: Timing = LOCKSTEP,
                  failsafe: FailSafeParams = DEFAULT_FAILSAFE, plan: EcuFaults | None = None,
                  steps: int | None = None) -> None:
         """``timing`` says which V2V frames are fresh and which SIM_Sync is the next; ``plan``: the
@@ -64,6 +66,9 @@ class EcuCore(FrameCore):
         self.vehicle = i = vehicle
         self.logic = EcuLogic(params, failsafe, vehicle, codec.quantizer(f"ECU_AccelCmd_{i}", "AccelCmd"))
         self.ctrl = self.logic.ctrl
+        #: a plug-in reads the whole V2V frames (position, age), CACC-DIFT the accelerations
+        self.frames = self.logic.plugin is not None
+        self.T = params.T
         self.plan = plan
         msg = codec.message
         self.id_sync = msg("SIM_Sync").frame_id
@@ -118,7 +123,8 @@ class EcuCore(FrameCore):
                 self.ego = ego
             elif fid in self.id_rx:
                 d = self.codec.decode(frame)
-                self.deliver(self.id_rx[fid], float(d.signals["Accel"]), d.counter, bool(d.e2e_ok), frame.timestamp)
+                self.deliver(self.id_rx[fid], float(d.signals["Accel"]), d.counter, bool(d.e2e_ok), frame.timestamp,
+                             float(d.signals["Position"]))
             elif fid == self.id_sync:
                 k = self.codec.decode(frame).signals["Step"]
             else:
@@ -139,34 +145,47 @@ class EcuCore(FrameCore):
             return self.step(k)
         return []
 
-    def deliver(self, hop: int, accel: float, counter: int | None, e2e_ok: bool, stamp: float = 0.0) -> None:
+    def deliver(self, hop: int, accel: float, counter: int | None, e2e_ok: bool, stamp: float = 0.0,
+                position: float = 0.0) -> None:
         """A V2V frame from predecessor i-hop was received (the newest of each hop is kept for the next step)."""
-        self.rx[hop] = _Rx(accel, counter, e2e_ok, stamp)
+        self.rx[hop] = _Rx(accel, counter, e2e_ok, stamp, position)
 
-    def taken(self) -> dict[int, float]:
-        """The received V2V accelerations, by hop, removed from the receive buffer (the twin's
-        fast path takes them over after a step the frame engine ran)."""
-        out = {hop: rx.accel for hop, rx in self.rx.items()}
+    def taken(self) -> dict[int, tuple[float, float]]:
+        """The received V2V frames' (acceleration, position), by hop, removed from the receive
+        buffer (the twin's fast path takes them over after a step the frame engine ran)."""
+        out = {hop: (rx.accel, rx.position) for hop, rx in self.rx.items()}
         self.rx.clear()
         return out
 
-    def _v2v(self, hop: int, k: int) -> float | None:
+    def _v2v(self, hop: int, k: int) -> _Rx | None:
         rx = self.rx.pop(hop, None)
         if rx is None:
             return None
         if rx.ok and self.timing.v2v_fresh(rx.counter, k, self.sync_stamp - rx.stamp, self.used_counter.get(hop)):
             self.used_counter[hop] = rx.counter
-            return rx.accel
+            return rx
         self.rejected += 1
         log.debug("ECU %d step %d: rejected V2V hop %d (e2e %s, counter %s)", self.vehicle, k, hop, rx.ok, rx.counter)
         return None
 
+    def _frames(self, got: dict[int, _Rx]) -> dict[int, V2V]:
+        """The delivered frames as a plug-in sees them; the age is T in lockstep (the frame of step
+        k-1, as in the twin: deterministic), the bus stamps' difference in real time."""
+        wall = self.timing.wall_clock
+        return {hop: V2V(rx.accel, rx.position, self.sync_stamp - rx.stamp if wall else self.T)
+                for hop, rx in got.items()}
+
     def step(self, k: int) -> list[can.Message]:
-        a1, a2 = self._v2v(1, k), self._v2v(2, k)
+        r1, r2 = self._v2v(1, k), self._v2v(2, k)
+        a1 = None if r1 is None else r1.accel
+        a2 = None if r2 is None else r2.accel
+        v2v = None
+        if self.frames:
+            v2v = self._frames({hop: rx for hop, rx in ((1, r1), (2, r2)) if rx is not None})
         r, ego = self.radar, self.ego
         self.radar = self.ego = None  # each step needs its own sensor frames
         out = self.logic.step(k, None if r is None else (r["Range"], r["RangeRate"], r["Valid"]),
-                              None if ego is None else (ego["Position"], ego["Speed"], ego["Accel"]), a1, a2)
+                              None if ego is None else (ego["Position"], ego["Speed"], ego["Accel"]), a1, a2, v2v)
         u = out.u
         bsm, cmd, status = self.names
         enc = self.codec.encode

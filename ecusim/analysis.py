@@ -1,6 +1,7 @@
-"""String-stability and discrete-stability analysis of the CACC-DIFT controller (``ecu-sim analyze``).
+"""String-stability and discrete-stability analysis of the CACC-DIFT controller and of Ploeg et al.'s
+CACC (``ecu-sim analyze``; docs/controllers.md says where the analysis does not generalise).
 
-Two independent questions, both checked numerically and against hand algebra:
+For CACC-DIFT, two independent questions, both checked numerically and against hand algebra:
 
 1. **Head-to-tail string stability under the paper's relaxation** (Gong et al. 2019, section IV.B).
    With G = 1/s^2, H = 1 + h s, K = w (w + s), F = 1/H (h = h_d, w = w_K) and upstream ratios
@@ -72,18 +73,51 @@ Two independent questions, both checked numerically and against hand algebra:
    The literal loop has a real root near -w h (exactly -w h as T -> 0); it crosses z = -1 when
    2 T h w^2 + (4 h + 2 T) w - 4 = 0, i.e. w h = 0.913 at h = 1 s, T = 0.1 s.  The filter state
    adds the eigenvalue a = 1 - T/h (0.9 at T = 0.1 s, h = 1 s) to the 4-state matrix.
+
+3. **Ploeg et al. (2011)**, ``controller: {type: ploeg}`` (:mod:`ecu.ploeg`): H U_i = K E_i + D U_{i-1}
+   with H = 1 + h s, K = kp + kd s, E_i = X_{i-1} - H X_i (e = x_{i-1} - x_i - L - h v_i in
+   deviations) and X = G U for both vehicles, G = 1/s^2.  Then H X_i/G = K X_{i-1} - K H X_i +
+   D X_{i-1}/G, so
+
+       Gamma(s) = X_i / X_{i-1} = (G K + D) / (H (1 + G K)) = (K + D s^2) / (H (s^2 + K))
+
+   (Ploeg et al.'s form with the project's G).  D = 1 (ideal link): Gamma = 1/H, |Gamma| < 1 for
+   every omega > 0 and h > 0.  D = e^{-theta s}: a V2V delay on u_{i-1} alone.  D = 0 (no BSM, the
+   project's degraded law u_{i-1} = 0): Gamma = K / (H (s^2 + K)), and with x = omega^2,
+   |Gamma|^2 <= 1 reads kp^2 + kd^2 x <= (1 + h^2 x)((kp - x)^2 + kd^2 x), i.e.
+       0 <= x (h^2 kp^2 - 2 kp) + x^2 (1 + h^2 (kd^2 - 2 kp)) + h^2 x^3,
+   which as x -> 0+ needs h^2 >= 2/kp, and is then sufficient when kd^2 >= 2 kp:  h >= sqrt(2/kp)
+   (3.162 s for kp = 0.2).
+
+   **Sampled, as implemented** (forward Euler, ecu.ploeg): u(k) = u(k-1) + (T/h)(-u(k-1) + kp e(k)
+   + kd (dv(k) - h a(k)) + u_{i-1}(k-1)), a(k) = u(k-1); plant x' = x + T v + T^2/2 u, so
+   X = G_d U with G_d(z) = T^2 (z + 1) / (2 (z - 1)^2), V = T U / (z - 1), for both vehicles.
+   With c = 1 - T/h - T kd, multiplying by (h/T) z (z - 1)^2:
+
+       Gamma(z) = [kp T^2 z (z+1)/2 + kd T z (z-1) + (z-1)^2]
+                  / [(h/T)(z - c)(z-1)^2 + kp T^2 z (z+1)/2 + (kp h + kd) T z (z-1)]
+
+   (without the BSM the (z-1)^2 of the numerator is gone).  Gamma(1) = 1; as T -> 0 with
+   z = 1 + sT it tends to the continuous form with D = 1: the BSM's u_{i-1}(k-1) and the ego's
+   a(k) = u(k-1) are both backward differences of the sampled speeds at step k, equally old.  The
+   denominator is h/T times the characteristic polynomial of the follower's loop, state
+   (d_gap, d_v, u(k-1)): the hand-built matrix, the one identified from ecu.ploeg.Ploeg and this
+   polynomial are checked against each other, and |Gamma(e^{j omega T})| against a sinusoid run
+   through the real controller and plant (tests/test_controller_plugins.py).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
 
 from ecu.controller import Controller, ControllerParams, Discretisation, Mode
+from ecu.ploeg import Ploeg, PloegParams
+from ecu.plugin import V2V, Inputs
 
 #: String stable means sup|SS| <= 1 + STRING_TOL.  |SS| is computed to ~1e-15; a looser 1e-9
 #: would move the ACC boundary down by ~8e-5 because there the excess is quadratic in the
@@ -135,30 +169,35 @@ def ss_magnitude(mode: Mode, w: float, h_d: float, omega: np.ndarray | float) ->
 
 
 def sup_ss(mode: Mode, w: float, h_d: float, omega: np.ndarray | None = None) -> tuple[float, float]:
-    """(sup_omega |SS(j omega)|, omega where attained); omega = 0.0 means the limit omega -> 0.
+    """(sup_omega |SS(j omega)|, omega where attained); omega = 0.0 means the limit omega -> 0."""
+    grid = OMEGA_GRID if omega is None else np.asarray(omega, dtype=float)
+    return sup_gain(lambda om: ss_magnitude(mode, w, h_d, om), grid, float(ss_magnitude(mode, w, h_d, 0.0)))
+
+
+def sup_gain(mag: Callable[[np.ndarray], np.ndarray], grid: np.ndarray, dc: float) -> tuple[float, float]:
+    """(sup of ``mag`` over ``grid`` and the limit ``dc`` at omega -> 0, omega where attained; 0.0
+    for the limit).
 
     Dense grid, then three rounds of local refinement (log-spaced, between the neighbours) around
     every local maximum of the grid: near a boundary the peak that matters can sit below a
     higher grid value elsewhere until it is resolved."""
-    grid = OMEGA_GRID if omega is None else np.asarray(omega, dtype=float)
-    mag = ss_magnitude(mode, w, h_d, grid)
+    m0 = mag(grid)
     n = len(grid)
-    padded = np.concatenate(([-np.inf], mag, [-np.inf]))
+    padded = np.concatenate(([-np.inf], m0, [-np.inf]))
     peaks = np.nonzero((padded[1:-1] >= padded[:-2]) & (padded[1:-1] >= padded[2:]))[0]
-    i = int(np.argmax(mag))
-    best, at = float(mag[i]), float(grid[i])
+    i = int(np.argmax(m0))
+    best, at = float(m0[i]), float(grid[i])
     for p in peaks.tolist():
         lo, hi = grid[max(p - 1, 0)], grid[min(p + 1, n - 1)]
         for _ in range(3):
             if not hi > lo:
                 break
             local = np.geomspace(lo, hi, 101)
-            m = ss_magnitude(mode, w, h_d, local)
+            m = mag(local)
             j = int(np.argmax(m))
             if m[j] > best:
                 best, at = float(m[j]), float(local[j])
             lo, hi = local[max(j - 1, 0)], local[min(j + 1, 100)]
-    dc = float(ss_magnitude(mode, w, h_d, 0.0))  # = 1 for every mode
     if dc >= best:
         return dc, 0.0
     return best, at
@@ -434,4 +473,218 @@ def format_report(result: AnalysisResult) -> str:
     out += [fmt.format(*x).rstrip() for x in lines]
     out += ["", "Findings:"]
     out += [f"- {f}" for f in result.findings]
+    return "\n".join(out)
+
+
+# --------------------------------------------------------------------------- Ploeg et al. (2011)
+#
+# Ploeg's controller (ecu.ploeg), h u' = -u + kp e + kd e' + u_{i-1}, on the project's plant
+# G = 1/s^2 (plant.dynamics: no actuator lag).  Module docstring, part 3.
+
+
+def ploeg_gamma(kp: float, kd: float, h: float, omega: np.ndarray | float, theta: float = 0.0,
+                link: bool = True) -> np.ndarray:
+    """|Gamma(j omega)| = |X_i / X_{i-1}| of the continuous model: (K + D s^2) / (H (s^2 + K)),
+    K = kp + kd s, H = 1 + h s, D = e^{-theta s} (``link``) or 0 (no BSM: u_{i-1} = 0)."""
+    s = 1j * np.asarray(omega, dtype=float)
+    K = kp + kd * s
+    D = np.exp(-theta * s) if link else 0.0
+    return np.abs((K + D * s * s) / ((1.0 + h * s) * (s * s + K)))
+
+
+def ploeg_polynomials(kp: float, kd: float, h: float, T: float, link: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Numerator and denominator in z of the sampled Gamma(z) = X_i(z) / X_{i-1}(z) of the
+    implementation (highest power first); the denominator is the follower's characteristic
+    polynomial times h/T."""
+    c = 1.0 - T / h - T * kd
+    zz1 = np.array([1.0, 1.0, 0.0]) * (kp * T * T / 2)  # kp T^2 z (z + 1) / 2
+    num = np.polyadd(zz1, np.array([kd * T, -kd * T, 0.0]))  # + kd T z (z - 1)
+    if link:
+        num = np.polyadd(num, np.array([1.0, -2.0, 1.0]))  # + (z - 1)^2: the BSM's u_{i-1}(k-1)
+    den = np.polymul([h / T, -c * h / T], [1.0, -2.0, 1.0])  # (h/T)(z - c)(z - 1)^2
+    den = np.polyadd(den, np.polyadd(zz1, np.array([1.0, -1.0, 0.0]) * ((kp * h + kd) * T)))
+    return num, den
+
+
+def ploeg_gamma_sampled(kp: float, kd: float, h: float, T: float, omega: np.ndarray | float,
+                        link: bool = True) -> np.ndarray:
+    """|Gamma(e^{j omega T})| of the implementation (0 < omega <= pi/T)."""
+    num, den = ploeg_polynomials(kp, kd, h, T, link)
+    z = np.exp(1j * np.asarray(omega, dtype=float) * T)
+    return np.abs(np.polyval(num, z) / np.polyval(den, z))
+
+
+def ploeg_sup(kp: float, kd: float, h: float, T: float, model: str, link: bool = True) -> tuple[float, float]:
+    """(sup |Gamma|, omega where attained; 0.0 = the limit omega -> 0, where Gamma = 1) of
+    ``model``: "ideal" (continuous, theta = 0), "delay" (continuous, theta = T) or "sampled"."""
+    if model == "sampled":
+        grid = np.logspace(-4.0, math.log10(math.pi / T), 4000)
+        return sup_gain(lambda om: ploeg_gamma_sampled(kp, kd, h, T, om, link), grid, 1.0)
+    theta = {"ideal": 0.0, "delay": T}[model]
+    return sup_gain(lambda om: ploeg_gamma(kp, kd, h, om, theta, link), OMEGA_GRID, 1.0)
+
+
+def ploeg_min_headway(kp: float, kd: float, T: float, model: str, link: bool = True,
+                      tol: float = STRING_TOL) -> float:
+    """Smallest h (s) from which sup |Gamma| <= 1 + tol, by a scan of h up to 100 s and bisection
+    (0.0: every scanned h, i.e. h > T for "sampled", which needs T < h; inf: none)."""
+    lo_h = T * (1.0 + 1e-9) if model == "sampled" else 1e-3
+    hs = np.geomspace(lo_h, 100.0, 121)
+
+    def stable(h: float) -> bool:
+        return ploeg_sup(kp, kd, h, T, model, link)[0] <= 1.0 + tol
+
+    ok = np.array([stable(float(h)) for h in hs])
+    if ok.all():
+        return 0.0
+    k = int(np.nonzero(~ok)[0][-1])
+    if k == len(hs) - 1:
+        return math.inf
+    lo, hi = float(hs[k]), float(hs[k + 1])
+    while hi - lo > 1e-9 * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if stable(mid) else (mid, hi)
+    return hi
+
+
+def ploeg_state_matrix(kp: float, kd: float, h: float, T: float) -> np.ndarray:
+    """Hand-built A of s(k+1) = A s(k), s = (d_gap, d_v, u(k-1)), behind a predecessor at constant
+    speed (u_{i-1} = 0, with or without its BSM): u(k) = (T/h) kp d_gap - (T/h)(kp h + kd) d_v
+    + (1 - T/h - T kd) u(k-1), then the plant."""
+    ku = np.array([T / h * kp, -T / h * (kp * h + kd), 1.0 - T / h - T * kd])
+    A = np.zeros((3, 3))
+    A[0] = np.array([1.0, -T, 0.0]) - 0.5 * T * T * ku
+    A[1] = np.array([0.0, 1.0, 0.0]) + T * ku
+    A[2] = ku
+    return A
+
+
+def identify_ploeg_matrix(kp: float, kd: float, h: float, T: float, v_pred: float = 20.0) -> np.ndarray:
+    """A identified column by column from the real :class:`ecu.ploeg.Ploeg` and the plant, the
+    ECU's inputs built as :mod:`ecu.logic` builds them (a = u(k-1), the BSM of i-1 with 0)."""
+    p = PloegParams(kp=kp, kd=kd, h=h)
+    gap0 = h * v_pred  # d = gap at L = vehicle length
+
+    def step(s: np.ndarray) -> np.ndarray:
+        ctrl = Ploeg(p, 2, T)
+        ctrl.u = float(s[2])
+        gap, v = gap0 + s[0], v_pred + s[1]
+        u = ctrl.step(Inputs(0, gap, v_pred - v, v, float(s[2]), 0.0, gap, {1: V2V(0.0, 0.0, T)})).u
+        return np.array([gap + T * (v_pred - v) - 0.5 * T * T * u - gap0, v + T * u - v_pred, u])
+
+    base = step(np.zeros(3))
+    return np.column_stack([step(np.eye(3)[j]) - base for j in range(3)])
+
+
+@dataclass(frozen=True)
+class PloegRow:
+    model: str  # ideal, delay, sampled
+    link: bool  # the BSM of i-1 delivered (CACC2) or not (ACC: u_{i-1} = 0)
+    sup: float
+    omega_max: float  # 0.0 = the limit omega -> 0
+    string_stable: bool
+    min_headway: float  # 0.0 = every h (> T for sampled), inf = none
+
+
+@dataclass(frozen=True)
+class PloegAnalysis:
+    kp: float
+    kd: float
+    h: float
+    T: float
+    rows: tuple[PloegRow, ...]
+    rho: float  # spectral radius of the sampled follower loop
+    filter_pole: float  # 1 - T/h
+    matrix_matches_controller: bool
+    findings: tuple[str, ...]
+
+    def row(self, model: str, link: bool = True) -> PloegRow:
+        return next(r for r in self.rows if r.model == model and r.link == link)
+
+
+PLOEG_MODELS = (("ideal", True), ("delay", True), ("sampled", True), ("ideal", False), ("sampled", False))
+_PLOEG_NAME = {
+    ("ideal", True): "CACC2, continuous, ideal link (theta = 0)",
+    ("delay", True): "CACC2, continuous, V2V delay theta = T",
+    ("sampled", True): "CACC2, sampled, as implemented",
+    ("ideal", False): "ACC (no BSM: u_{i-1} = 0), continuous",
+    ("sampled", False): "ACC (no BSM: u_{i-1} = 0), sampled",
+}
+
+
+def ploeg_acc_boundary(kp: float, kd: float) -> float:
+    """The degraded law's smallest string-stable h by hand (module docstring): sqrt(2 / kp) when
+    kd^2 >= 2 kp; nan otherwise (then only the numeric boundary)."""
+    return math.sqrt(2.0 / kp) if kd * kd >= 2.0 * kp else math.nan
+
+
+def analyze_ploeg(kp: float, kd: float, h: float, T: float) -> PloegAnalysis:
+    rows = []
+    for model, link in PLOEG_MODELS:
+        sup, at = ploeg_sup(kp, kd, h, T, model, link)
+        rows.append(PloegRow(model, link, sup, at, sup <= 1.0 + STRING_TOL, ploeg_min_headway(kp, kd, T, model, link)))
+    A = ploeg_state_matrix(kp, kd, h, T)
+    match = bool(np.allclose(identify_ploeg_matrix(kp, kd, h, T), A, rtol=1e-9, atol=1e-9))
+    result = PloegAnalysis(kp=kp, kd=kd, h=h, T=T, rows=tuple(rows), rho=spectral_radius(A), filter_pole=1.0 - T / h,
+                           matrix_matches_controller=match, findings=())
+    return PloegAnalysis(**{**result.__dict__, "findings": tuple(_ploeg_findings(result))})
+
+
+def _headway_text(h: float, model: str) -> str:
+    if h == 0.0:
+        return "every h > T" if model == "sampled" else "every h > 0"
+    if math.isinf(h):
+        return "none up to 100 s"
+    return f"h >= {h:.5f} s"
+
+
+def _ploeg_findings(r: PloegAnalysis) -> list[str]:
+    out = []
+    delay, sampled, acc = r.row("delay"), r.row("sampled"), r.row("sampled", False)
+    out.append("With an ideal link Gamma = 1/H = 1/(1 + h s): string stable for every h > 0, whatever kp, kd "
+               "(Ploeg et al.'s design).")
+    out.append(f"A V2V delay theta = T = {r.T:g} s on u_{{i-1}} alone (continuous model) needs "
+               f"{_headway_text(delay.min_headway, 'delay')}; at h = {r.h:g} s sup|Gamma| = {delay.sup:.6f}"
+               + ("." if delay.string_stable else f" at omega = {delay.omega_max:.4g} rad/s: NOT string stable."))
+    out.append(f"As implemented (lockstep, T = {r.T:g} s) the BSM's u_{{i-1}}(k-1) is exactly as old as the ego "
+               f"acceleration a_i(k) = u_i(k-1) (PLANT_Ego.Accel): both are backward differences of the sampled "
+               f"speeds at step k, so the one-step age is no delay relative to the other inputs; the sampled loop "
+               f"needs {_headway_text(sampled.min_headway, 'sampled')}, and at h = {r.h:g} s sup|Gamma| = "
+               f"{sampled.sup:.6f}" + (" (string stable)." if sampled.string_stable else ": NOT string stable."))
+    hand = ploeg_acc_boundary(r.kp, r.kd)
+    text = (f"Without the BSM (u_{{i-1}} = 0, the project's degraded law) string stability needs "
+            f"{_headway_text(acc.min_headway, 'sampled')} sampled, "
+            f"{_headway_text(r.row('ideal', False).min_headway, 'ideal')} continuous")
+    if math.isfinite(hand):
+        text += f" (by hand: h >= sqrt(2/kp) = {hand:.5f} s, as kd^2 >= 2 kp)"
+    out.append(text + f"; at h = {r.h:g} s sup|Gamma| = {acc.sup:.4f}"
+               + ("." if acc.string_stable else ": a lost link amplifies disturbances down the string."))
+    state = "stable" if r.rho < 1.0 else "UNSTABLE"
+    out.append(f"The sampled follower loop (gap, v, u) is {state}: spectral radius {r.rho:.4f}; the filter's own "
+               f"pole 1 - T/h = {r.filter_pole:.4f}.")
+    if r.matrix_matches_controller:
+        out.append("The hand-built state matrix matches the one identified from ecu.ploeg.Ploeg.")
+    else:
+        out.append("The state matrix identified from ecu.ploeg.Ploeg differs from the hand-built one.")
+    out.append("Not covered: saturation (accel limits), quantisation, the fail-safe's FAULT braking and "
+               "transfer ramps, and switching between CACC2 and ACC as frames come and go (as for CACC-DIFT, "
+               "each mode is analysed as if it held).")
+    return out
+
+
+def format_ploeg_report(r: PloegAnalysis) -> str:
+    head = ("model", "sup|Gamma|", "argmax w", "stable", "smallest string-stable h")
+    lines = []
+    for row in r.rows:
+        lines.append((_PLOEG_NAME[(row.model, row.link)], f"{row.sup:.6f}",
+                      "0 (limit)" if row.omega_max == 0.0 else f"{row.omega_max:.4g}",
+                      "yes" if row.string_stable else "NO", _headway_text(row.min_headway, row.model)))
+    widths = [max(len(x[i]) for x in [head, *lines]) for i in range(len(head))]
+    fmt = "  ".join(f"{{:<{n}}}" for n in widths)
+    out = ["String stability |Gamma(j omega)| = |X_i/X_{i-1}| <= 1 of Ploeg et al. (2011), one-vehicle look-ahead,",
+           f"on the plant G = 1/s^2: kp = {r.kp:g}, kd = {r.kd:g}, h = {r.h:g} s, T = {r.T:g} s; argmax w in rad/s",
+           "", fmt.format(*head), fmt.format(*("-" * n for n in widths))]
+    out += [fmt.format(*x).rstrip() for x in lines]
+    out += ["", "Findings:"]
+    out += [f"- {f}" for f in r.findings]
     return "\n".join(out)

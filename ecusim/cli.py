@@ -17,7 +17,8 @@ from bus.cli_common import DEFAULT_DBC, ScenarioBus
 from bus.codec import Codec
 from bus.errors import ConfigError, DbcError, exit_status
 from bus.stats import DEFAULT_BITRATE, dbc_bitrate
-from ecusim import analysis, compare, node_cli, params
+from ecu.ploeg import PloegParams
+from ecusim import analysis, compare, controllers, node_cli, params
 from ecusim.metrics import write_figures_safely, write_run
 from ecusim.scenario import Scenario, ScenarioError, load_scenario, one_line, with_overrides
 from ecusim.supervisor import Supervisor
@@ -147,7 +148,16 @@ def cmd_dbc(args: argparse.Namespace) -> int:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
+    """The scenario's controller: CACC-DIFT's analysis, Ploeg's, or (a plug-in) none (exit 2)."""
     sc = load_scenario(args.scenario)
+    c = sc.controller
+    if c.type == "ploeg":
+        k = PloegParams.model_validate(c.params)
+        print(analysis.format_ploeg_report(analysis.analyze_ploeg(k.kp, k.kd, k.h, sc.dt)))
+        return 0
+    if c.type != controllers.DEFAULT:
+        raise CliError(f"analyze: {args.scenario}: no analysis for controller type {c.type} "
+                       f"(only cacc-dift and ploeg; docs/controllers.md)")
     p = params.controller_params(sc)
     result = analysis.analyze(p.w, p.h_d, p.T)
     print(analysis.format_report(result))
@@ -228,7 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("twin", help="run a scenario in one process, without a bus")
     run_options(p)
     p.set_defaults(func=cmd_twin)
-    p = sub.add_parser("analyze", help="string stability and discrete stability of the scenario's controller")
+    p = sub.add_parser("analyze", help="string stability and discrete stability of the scenario's controller "
+                                            "(cacc-dift or ploeg)")
     p.add_argument("scenario")
     p.set_defaults(func=cmd_analyze)
     for name, mod, help_text in TOOLS:

@@ -53,7 +53,7 @@ class FrameEngine:
         self.plan = plan if plan is not None else FaultPlan(sc)
         self.n = n = sc.platoon.followers
         self.timing = params.timing(sc)
-        self.ctrl, self.failsafe = params.controller_params(sc), params.ecu_failsafe(sc)
+        self.ctrl, self.failsafe = params.controller(sc), params.ecu_failsafe(sc)
         self.stepper = PlantStepper(codec, params.plant_params(sc), self.plan, self.timing)
         self.channel = ChannelCore(codec, params.channel(sc), n, self.plan, self.timing, steps=self.stepper.steps)
         self.ecus: dict[int, EcuCore] = {i: self.new_ecu(i) for i in range(1, n + 1)}

@@ -32,7 +32,7 @@ def write_figures(r: RunResult, folder: Path) -> list[Path]:
     ax2.set_ylabel("speed error v_{i-1} - v_i [m/s]")
     ax2.set_xlabel("t [s]")
     ax1.legend(ncol=min(n, 9), fontsize=7, loc="upper right")
-    ax1.set_title(f"{r.scenario.name}: tracking errors ({r.scenario.controller.policy.upper()})")
+    ax1.set_title(f"{r.scenario.name}: tracking errors ({r.scenario.controller.label})")
     fig.tight_layout()
     out.append(folder / "errors.png")
     fig.savefig(out[-1], dpi=110)

@@ -64,6 +64,7 @@ def summary(r: RunResult) -> dict:
     out = {
         "scenario": r.scenario.name,
         "seed": r.scenario.seed,
+        "controller": r.scenario.controller.type,
         "policy": r.scenario.controller.policy,
         "discretisation": r.scenario.controller.discretisation,
         "steps": int(len(r.t)),

@@ -1,7 +1,8 @@
 """The one translator from a validated :class:`Scenario` to the cores' parameter objects.
 
 Cores never see the whole scenario: the plant gets :class:`plant.node.PlantParams`, each ECU
-:class:`ecu.controller.ControllerParams` and :class:`ecu.logic.FailSafeParams`, the channel a
+:class:`ecu.controller.ControllerParams` (or a plug-in's :class:`ecu.plugin.PluginSpec`) and
+:class:`ecu.logic.FailSafeParams`, the channel a
 seeded :class:`bus.loss.Channel`, every node its :class:`bus.timing.Timing` and the
 :class:`bus.factory.BusSpec` of the bus it opens.  The twin, the node processes and the studies
 all build them here, so they start from exactly the same objects.
@@ -26,6 +27,8 @@ from bus.stats import dbc_bitrate
 from bus.timing import BusLockstep, Lockstep, Realtime, Timing
 from ecu.controller import ControllerParams, Mode
 from ecu.logic import FailSafeParams
+from ecu.plugin import PluginSpec
+from ecusim import controllers
 from ecusim.faults import FaultPlan, medium_node
 from ecusim.scenario import (
     BernoulliLoss,
@@ -83,7 +86,19 @@ def channel(sc: Scenario) -> loss.Channel:
     return loss.Channel(links, loss_model(sc), seed=sc.seed, outages=outages(sc))
 
 
+def controller(sc: Scenario) -> ControllerParams | PluginSpec:
+    """The ECUs' control law: CACC-DIFT's parameters, or the plug-in ``controller.type`` names."""
+    c = sc.controller
+    if c.type == controllers.DEFAULT:
+        return controller_params(sc)
+    try:
+        return controllers.spec(c.type, c.params, sc.dt, sc.platoon.vehicle_length - c.L)
+    except ValueError as exc:
+        raise ScenarioError(f"controller: {exc}") from None
+
+
 def controller_params(sc: Scenario) -> ControllerParams:
+    """CACC-DIFT's parameters (the flat keys of ``controller:``)."""
     c = sc.controller
     return ControllerParams(
         w={m: getattr(c.w, m.name) for m in Mode},
@@ -225,8 +240,8 @@ def start(sc: Scenario) -> Start:
     """Leader profile, number of steps and the initial platoon state.
 
     Every vehicle starts at v0 (default: the leader's first speed, the lead-in's if there is one), spaced
-    x_{i-1} - x_i = h_d v0 + L (zero spacing error, eq. 5) unless the scenario
-    sets initial_spacing.
+    x_{i-1} - x_i = h v0 + L (zero spacing error, eq. 5; h the controller's headway, h_d for
+    CACC-DIFT) unless the scenario sets initial_spacing.
     """
     try:
         profile = LeaderProfile.load(sc.leader.profile)
@@ -247,7 +262,7 @@ def start(sc: Scenario) -> Start:
     v_start = float(profile.v[0]) if sc.platoon.initial_speed is None else sc.platoon.initial_speed
     spacing = sc.platoon.initial_spacing
     if spacing is None:
-        spacing = sc.controller.h_d * v_start + sc.controller.L
+        spacing = sc.controller.headway * v_start + sc.controller.L
     n = sc.platoon.followers
     x0 = [-i * spacing for i in range(n + 1)]
     v0 = [float(profile.v[0])] + [v_start] * n

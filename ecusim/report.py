@@ -112,7 +112,7 @@ def errors_figure(r, case: dict, out: Path) -> Path:
     axes[-1].set_xlabel("t [s]" + ("   (grey: synthetic lead-in from 25 m/s, not NGSIM data)" if k0 else ""))
     sc = r.scenario
     axes[0].set_title(f"{case['label']}: tracking errors, seed {sc.seed}, {case['showcase']['engine']} "
-                      f"({sc.controller.policy.upper()}, {sc.controller.discretisation}) - cf. Fig. 4", fontsize=10)
+                      f"({sc.controller.label}, {sc.controller.discretisation}) - cf. Fig. 4", fontsize=10)
     return _save(fig, out / f"errors_{slug(case['label'])}.png")
 
 
@@ -268,7 +268,9 @@ def _case_line(c: dict) -> list[str]:
     leader = "NGSIM I-80" + (f" after a synthetic lead-in from {lead['from_speed']:g} m/s ({lead['duration']:g} s)"
                              if lead else "")
     loss = ", ".join(f"{k}={v}" for k, v in sc["channel"]["loss"].items())
-    return [c["label"], f"`{c['file']}`", sc["controller"]["policy"].upper(), sc["controller"]["discretisation"],
+    ctrl = sc["controller"]
+    scheme = ctrl["policy"].upper() if ctrl.get("type", "cacc-dift") == "cacc-dift" else ctrl["type"]
+    return [c["label"], f"`{c['file']}`", scheme, ctrl["discretisation"],
             leader, loss, f"{sc['duration']:g} s" if sc["duration"] else "profile"]
 
 

@@ -25,10 +25,10 @@ class RunResult(Recording):
         return int(self.x.shape[1]) - 1
 
     def spacing_error(self) -> np.ndarray:
-        """e_i = x_{i-1} - x_i - L - h_d v_i (eq. 5); column 0 (leader) is 0."""
+        """e_i = x_{i-1} - x_i - L - h v_i (eq. 5; h = h_d, or a plug-in's headway); column 0 (leader) is 0."""
         c = self.scenario.controller
         e = np.zeros_like(self.x)
-        e[:, 1:] = self.x[:, :-1] - self.x[:, 1:] - c.L - c.h_d * self.v[:, 1:]
+        e[:, 1:] = self.x[:, :-1] - self.x[:, 1:] - c.L - c.headway * self.v[:, 1:]
         return e
 
     def speed_error(self) -> np.ndarray:

@@ -67,7 +67,7 @@ def plan_for(sc: Scenario, injected: Injected = ()) -> FaultPlan:
 def run_ecu(sc: Scenario, vehicle: int, spec: BusSpec, codec: Codec, report: Report = print_report,
             control: Control | None = None, injected: Injected = ()) -> int:
     timing, plan = params.timing(sc), plan_for(sc, injected)
-    core = EcuCore(codec, params.controller_params(sc), vehicle, timing, params.ecu_failsafe(sc), plan,
+    core = EcuCore(codec, params.controller(sc), vehicle, timing, params.ecu_failsafe(sc), plan,
                    steps=params.steps(sc))
     return serve(spec, core, timing, report, f"ecu{vehicle}", control, plan,
                  medium=params.node_medium(sc, codec, medium_node(f"ecu{vehicle}")))

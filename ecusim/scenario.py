@@ -24,11 +24,21 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Self
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from bus.errors import ConfigError
 from bus.files import read_bounded_text
 from bus.protocol import FAULT_KINDS, FRAME_FAULT_MESSAGES, MAX_FOLLOWERS
+from ecusim import controllers
 
 #: at most one error line this long (a 100k-character key or value is cut, control characters escaped)
 MAX_MESSAGE = 300
@@ -173,12 +183,87 @@ class WConfig(_Strict):
     ACC: Annotated[float, _fin(MIN_W, MAX_W)] = 1.45
 
 
+#: controller.params: a plug-in's parameters, at most 32, named like Python identifiers, scalar values
+ParamValue = Annotated[str, Field(max_length=MAX_OPTION_STR)] | bool | int | Annotated[float, _fin()]
+#: the keys only CACC-DIFT reads
+DIFT_KEYS = ("policy", "discretisation", "w")
+
+
 class ControllerConfig(_Strict):
+    """The control law (docs/controllers.md): ``type`` is ``cacc-dift`` (Gong et al. 2019, the
+    default; its parameters are the keys policy, discretisation, h_d and w), ``ploeg`` (Ploeg
+    et al. 2011), ``package.module:Class`` or an entry point of the group ``ecusim.controllers``;
+    a plug-in's parameters are ``params``, validated by the plug-in.  L is every law's."""
+
+    type: Annotated[str, Field(pattern=controllers.TYPE_RE)] = controllers.DEFAULT
     policy: Literal["dift", "fift"] = "dift"
     discretisation: Literal["exact", "literal"] = "exact"
+    #: CACC-DIFT's desired time headway; a plug-in's if it has no headway of its own (docs/controllers.md)
     h_d: Annotated[float, _fin(MIN_HEADWAY_S, MAX_HEADWAY_S)] = 1.0
     L: Annotated[float, _fin(0, MAX_STANDSTILL_M)] = 5.0
     w: WConfig = WConfig()
+    params: Annotated[dict[Annotated[str, Field(pattern=OPTION_KEY_RE)], ParamValue],
+                      Field(max_length=MAX_OPTIONS)] = Field(default_factory=dict)
+
+    @field_validator("type")
+    @classmethod
+    def _loads(cls, name: str) -> str:
+        if name != controllers.DEFAULT:
+            controllers.load(name)
+        return name
+
+    @field_validator("params", mode="before")
+    @classmethod
+    def _scalars(cls, params: Any) -> Any:
+        if isinstance(params, dict):
+            for key, value in params.items():
+                if not isinstance(value, (str, int, float, bool)):
+                    raise ValueError(f"{one_line(str(key), 40)}: a parameter is a string, number or boolean, "
+                                     f"not {type(value).__name__}")
+        return params
+
+    @field_validator("params")
+    @classmethod
+    def _plugin_params(cls, params: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+        name = info.data.get("type")
+        if name == controllers.DEFAULT and params:
+            raise ValueError("cacc-dift takes its parameters as the keys policy, discretisation, h_d, L and w")
+        if name is not None and name != controllers.DEFAULT:
+            controllers.parameters(controllers.load(name), params)
+        return params
+
+    @model_validator(mode="after")
+    def _keys_of_the_type(self) -> Self:
+        if self.type == controllers.DEFAULT:
+            return self
+        # (a key at its default passes: a dumped scenario, scenario.yaml of a run folder, has them all)
+        given = [k for k in DIFT_KEYS if getattr(self, k) != ControllerConfig.model_fields[k].default]
+        if given:
+            raise ValueError(f"{', '.join(given)}: only for type cacc-dift, not {self.type} "
+                             f"(its parameters go in controller.params)")
+        if self.h_d != ControllerConfig.model_fields["h_d"].default and self.has_headway:
+            raise ValueError(f"h_d: {self.type} has a time headway of its own (in controller.params)")
+        return self
+
+    @property
+    def has_headway(self) -> bool:
+        """The plug-in defines its own time headway (ecu.plugin: ``headway(params)``)."""
+        return self.type != controllers.DEFAULT and callable(getattr(controllers.load(self.type), "headway", None))
+
+    @property
+    def headway(self) -> float:
+        """The time headway of the spacing policy (s): h_d, or the plug-in's own; it sets the
+        initial spacing h v0 + L and the recorded spacing error x_{i-1} - x_i - L - h v_i."""
+        if self.type == controllers.DEFAULT:
+            return self.h_d
+        return controllers.headway(self.type, self.params, self.h_d)
+
+    @property
+    def label(self) -> str:
+        """A short name for titles and tables: DIFT, FIFT, PLOEG, or the plug-in's type."""
+        if self.type == controllers.DEFAULT:
+            return self.policy.upper()
+        return self.type.upper() if self.type in controllers.BUILTIN else self.type
 
 
 class PerfectLoss(_Strict):
@@ -540,6 +625,19 @@ class Scenario(_Strict):
     output_dir: Path = Path("runs")
 
     _paths = field_validator("dbc", "output_dir")(_check_path)
+
+    @model_validator(mode="after")
+    def _controller_builds(self) -> Scenario:
+        """A plug-in is built once here, for vehicle 1 at this dt, so that its constructor's
+        refusal (e.g. Ploeg's h <= T) is a scenario error, not an ECU that fails to start."""
+        c = self.controller
+        if c.type != controllers.DEFAULT:
+            try:
+                controllers.spec(c.type, c.params, self.dt, self.platoon.vehicle_length - c.L)
+                controllers.headway(c.type, c.params, c.h_d)
+            except ValueError as exc:
+                raise ValueError(f"controller: {exc}") from None
+        return self
 
     @model_validator(mode="after")
     def _links_exist(self) -> Scenario:

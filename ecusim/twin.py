@@ -7,10 +7,12 @@ the same core objects without building frames: the plant's state and recording
 (:class:`plant.node.PlantStepper`), each ECU's application (:class:`ecu.logic.EcuLogic`), the
 channel's loss model and positions (:class:`bus.channel.ChannelCore`) and the plant's command
 monitor.  Every value that would cross the bus goes through the DBC quantisation of its
-signal (``Codec.quantizer``: cantools' own scaling), once, as encoding does.  The fast path
-holds no rule of its own: without a fault every frame is sent, valid and fresh, every link
-the loss model delivers is forwarded and accepted, every command is applied, and the tests
-assert that the twin equals the frame engine for every fault kind.
+signal (``Codec.quantizer``: cantools' own scaling), once, as encoding does.  A plug-in
+controller (:mod:`ecu.plugin`) also gets each delivered BSM's position and age (T, the frame
+of step k-1, as an ECU in lockstep).  The fast path holds no rule of its own: without a
+fault every frame is sent, valid and fresh, every link the loss model delivers is forwarded
+and accepted, every command is applied, and the tests assert that the twin equals the frame
+engine for every fault kind.
 
 Step k (DESIGN section 3), state k held by the plant:
   1. plant: radar/ego of state k, leader BSM with u0(k);
@@ -27,6 +29,7 @@ import time
 from bus.codec import Codec
 from bus.protocol import counter_of
 from bus.stats import frame_bits
+from ecu.plugin import V2V
 from ecusim.engine import FrameEngine, Progress
 from ecusim.faults import FaultPlan
 from ecusim.result import RunResult
@@ -51,6 +54,9 @@ class Twin(FrameEngine):
         #: the fast path's V2V receive buffers, rx[dst][hop] (None: not delivered last step);
         #: after a step of the frame engine they are in the ECU cores instead
         self.rx: list[list[float | None]] = [[None, None, None] for _ in range(n + 1)]
+        #: a plug-in reads the whole frames: the position of each delivered BSM, rxp[dst][hop]
+        self.frames = any(core.frames for core in self.ecus.values())
+        self.rxp: list[list[float]] = [[0.0, 0.0, 0.0] for _ in range(n + 1)]
         self.bsm_acc = [0.0] * (n + 1)  # what each BSM of the last fast step said
         self.fast_last = True  # the last step ran on the fast path (step 0: nothing received yet)
         self.wall = 0.0
@@ -103,14 +109,18 @@ class Twin(FrameEngine):
             for hop in (1, 2):
                 acc = self.rx[i][hop]
                 if acc is not None:
-                    core.deliver(hop, acc, counter, True)
+                    core.deliver(hop, acc, counter, True, position=self.rxp[i][hop])
                     self.rx[i][hop] = None
 
     def _from_cores(self) -> None:
         """Take over the V2V frames the ECU cores received in the frame engine's last step."""
         for i, core in self.ecus.items():
             got = core.taken()
-            self.rx[i][1], self.rx[i][2] = got.get(1), got.get(2)
+            for hop in (1, 2):
+                frame = got.get(hop)
+                self.rx[i][hop] = None if frame is None else frame[0]
+                if frame is not None:
+                    self.rxp[i][hop] = frame[1]
 
     def step_to(self, k_end: int, progress: Progress | None = None) -> None:
         """Run steps self.k .. k_end-1."""
@@ -148,12 +158,12 @@ class Twin(FrameEngine):
         # the acceleration applied over step k-1 (PLANT_Ego.Accel): the command sent, every one was applied
         a_prev = rec.A[k - 1].tolist() if k else [0.0] * (self.n + 1)
         u = st.u
-        ecus = self.ecus
+        ecus, frames = self.ecus, self.frames
         M, AL, BE, F = rec.M[k], rec.AL[k], rec.BE[k], rec.F[k]
         for i, (gap, rate) in enumerate(plant.radars(), start=1):
             r = rx[i]
             out = ecus[i].logic.step(k, (q_range(gap), q_rate(rate), 1), (q_pos(x[i]), q_speed(v[i]), a_prev[i]),
-                                     r[1], r[2])
+                                     r[1], r[2], self._frames(i) if frames else None)
             u[i - 1] = out.u
             pos[i] = q_bsm_pos(out.position)
             bsm_acc[i] = q_bsm_acc(out.u)
@@ -164,7 +174,16 @@ class Twin(FrameEngine):
         rec.D[k] = delivered
         for (dst, hop), (src, _), ok in zip(self.link_rx, self.links, delivered.tolist(), strict=True):
             rx[dst][hop] = bsm_acc[src] if ok else None
+        if frames:
+            rxp = self.rxp
+            for (dst, hop), (src, _) in zip(self.link_rx, self.links, strict=True):
+                rxp[dst][hop] = pos[src]
         st.finish()
+
+    def _frames(self, i: int) -> dict[int, V2V]:
+        """The BSMs delivered to follower i for this step, whole (a plug-in's input)."""
+        r, p, T = self.rx[i], self.rxp[i], self.sc.dt
+        return {hop: V2V(acc, p[hop], T) for hop in (1, 2) if (acc := r[hop]) is not None}
 
     def result(self, wall_time_s: float | None = None) -> RunResult:
         return super().result(self.wall if wall_time_s is None else wall_time_s)
