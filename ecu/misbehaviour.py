@@ -74,7 +74,7 @@ class MisbehaviourDetector:
         acceleration applied over step k-1 (``PLANT_Ego.Accel``) and the BSM of i-1 of step k-1
         received for this step ((position, acceleration), or None)."""
         p, last = self.p, self._last
-        r_x = r_a = None
+        r_x: float | None = None
         if bsm is not None and last is not None and last[0] == k - 1:
             _, rng0, rate0, x0 = last
             r_x = bsm[0] - x0 - p.vehicle_length - rng0
