@@ -16,6 +16,7 @@ its E2E check is forwarded as it is, for the receiver to reject.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Protocol
 
 import can
@@ -51,10 +52,15 @@ class ChannelFaults(Protocol):
 
 class ChannelCore(FrameCore):
     def __init__(self, codec: Codec, channel: loss.Channel, followers: int,
-                 plan: ChannelFaults | None = None, timing: Timing = LOCKSTEP, steps: int | None = None) -> None:
+                 plan: ChannelFaults | None = None, timing: Timing = LOCKSTEP, steps: int | None = None,
+                 outside: Iterable[int] = ()) -> None:
         """``timing`` says which SIM_Sync is the next; ``steps``: the run's length (an end-of-run
-        SIM_Sync counts only after step steps-1; None: whenever it comes)."""
+        SIM_Sync counts only after step steps-1; None: whenever it comes). ``outside`` (lockstep with
+        devices under test): the followers whose ECU is outside; at the deadline (:meth:`close`) the
+        open step stops waiting for their BSMs only, and is decided once the others' are in."""
         super().__init__()
+        self.outside = frozenset(outside)
+        self.waived: set[int] = set()  # outside senders the open step no longer waits for
         self.timing, self.steps = timing, steps
         self.last_sync: int | None = None  # the last SIM_Sync taken (None: the next one is taken)
         self.sync_stamp = 0.0  # its bus stamp
@@ -82,8 +88,17 @@ class ChannelCore(FrameCore):
         return self.k is not None
 
     def close(self) -> list[can.Message]:
-        """Decide the open step with the BSMs that arrived (real time: its deadline has passed)."""
-        return self._decide() if self.k is not None else []
+        """The open step's deadline has passed: decide it with the BSMs that arrived (real time), or,
+        with outside senders, stop waiting for theirs and decide once every other BSM is in (a
+        built-in ECU's BSM is waited for as without outside nodes)."""
+        if self.k is None:
+            return []
+        if not self.outside:
+            return self._decide()
+        missing = {j for j in self.outside if j not in self.bsm} - self.waived
+        self.waived |= missing
+        self.expected -= len(missing)
+        return self._decide() if len(self.bsm) >= self.expected else []
 
     def bus_off(self) -> None:
         """The connection was cut: the open step's BSMs are gone; the next SIM_Sync opens a new step."""
@@ -114,8 +129,8 @@ class ChannelCore(FrameCore):
                 else:
                     self.leader_next = entry  # the plant sends it just before SIM_Sync(k)
             elif self.k is not None:
-                if d.e2e_ok and d.counter != counter_of(self.k):
-                    return []  # a valid BSM of an earlier step: late
+                if d.e2e_ok and d.counter != counter_of(self.k) or j in self.waived:
+                    return []  # a valid BSM of an earlier step, or after its sender's deadline: late
                 self.bsm[j] = entry
                 if len(self.bsm) == self.expected:
                     return self._decide()
@@ -142,6 +157,7 @@ class ChannelCore(FrameCore):
         self.k = self.last_sync = k
         self.bsm = {0: self.leader_next} if self.leader_next is not None else {}
         self.leader_next = None
+        self.waived = set()
         plan = self.plan
         self.expected = self.n + 1 if not plan else sum(plan.bsm_expected(j, k) for j in range(self.n + 1))
         if len(self.bsm) >= self.expected:  # nothing more can come (e.g. every ECU silent)

@@ -29,6 +29,10 @@ from plant.node import PlantStepper
 
 OnStep = Callable[[], None]
 
+#: lockstep with outside nodes: frames already received that are read before an answer time is
+#: declared over (a step has ~60; bounded, so that a flooding node cannot hold the step open)
+MAX_DRAIN = 1000
+
 
 class StepTimeout(RunError):
     """A lockstep step did not get every answer in time."""
@@ -104,8 +108,14 @@ class LockstepDriver:
                 now = time.monotonic()
                 if answer_by is not None and now >= answer_by:
                     answer_by = None
-                    stepper.waive(list(outside.vehicles), outside.channel)
-                    self._check_silence(stepper)
+                    # what came in time but is not read yet (this process was not scheduled) counts
+                    for _ in range(MAX_DRAIN):
+                        if stepper.complete or (frame := recv(0.0)) is None:
+                            break
+                        handle(frame)
+                    if not stepper.complete:
+                        stepper.waive(list(outside.vehicles), outside.channel)
+                        self._check_silence(stepper)
                     continue
                 remaining = deadline - now
                 if remaining <= 0:

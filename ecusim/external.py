@@ -98,6 +98,11 @@ def is_outside(peer: tuple[str, int], hub: tuple[str, int], own: Iterable[int]) 
     return True, f"{where}, pid {pid} ({comm})"
 
 
+def connected(peer: tuple[str, int], hub: tuple[str, int]) -> bool:
+    """Whether the client at ``peer`` is still connected to the hub at ``hub`` (a process holds its socket)."""
+    return socket_inode(peer, hub) is not None
+
+
 def _shown(path: Path) -> str:
     try:
         return str(path.resolve().relative_to(Path.cwd().resolve()))

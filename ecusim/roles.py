@@ -78,10 +78,13 @@ def run_ecu(sc: Scenario, vehicle: int, spec: BusSpec, codec: Codec, report: Rep
 def run_channel(sc: Scenario, spec: BusSpec, codec: Codec, report: Report = print_report,
                 control: Control | None = None, injected: Injected = ()) -> int:
     timing, plan = params.timing(sc), plan_for(sc, injected)
-    core = ChannelCore(codec, params.channel(sc), sc.platoon.followers, plan, timing, steps=params.steps(sc))
-    deadline_s = timing.channel_deadline_s
-    if deadline_s is None and external.vehicles(sc):  # lockstep: an outside ECU's BSM is waited for so long
+    deadline_s, outside = timing.channel_deadline_s, external.vehicles(sc)
+    if deadline_s is None and outside:  # lockstep: an outside ECU's BSM is waited for so long (the others' as ever)
         deadline_s = sc.external.answer_timeout_s
+    else:
+        outside = []
+    core = ChannelCore(codec, params.channel(sc), sc.platoon.followers, plan, timing, steps=params.steps(sc),
+                       outside=outside)
     return serve(spec, core, timing, report, "channel", control, plan, deadline_s=deadline_s,
                  medium=params.node_medium(sc, codec, medium_node("channel")))
 
@@ -236,7 +239,7 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
     timing, plan = params.timing(sc), plan_for(sc, injected)
     if timing.wall_clock and sc.bus.medium == "can":  # the step clock just below the hub's medium
         realtime_priority("plant", PLANT_PRIORITY)
-    stepper = PlantStepper(codec, params.plant_params(sc), plan, timing)
+    stepper = PlantStepper(codec, params.plant_params(sc), plan, timing, external.vehicles(sc))
     mp = params.medium(sc, codec)
     ph = None if mp is None else params.phases(sc, mp)
     outside = Outside(tuple(external.vehicles(sc)), "channel" in sc.external.nodes, sc.external.answer_timeout_s)

@@ -145,6 +145,7 @@ class Supervisor:
         self.announce = announce or (lambda line: log.info("%s", line))
         self.opens: list[dict] = []  # the hub's reports of clients that opened a channel, not yet looked at
         self.outside: list[str] = []  # the outside clients that connected (address, process)
+        self._outside_at: list[tuple[tuple[str, int], tuple[str, int]]] = []  # ... their (client, hub) addresses
 
     # ---- processes -----------------------------------------------------------------------
 
@@ -287,27 +288,44 @@ class Supervisor:
             self.announce(line)
         want, timeout = len(sc.external.nodes), sc.external.connect_timeout_s
         deadline = time.monotonic() + timeout
-        while len(self.outside) < want:
+        while True:
             own = [os.getpid(), *(n.proc.pid for n in self.nodes.values() if n.proc.pid is not None)]
+            self._forget_gone()  # a client that closed again (a device that rebooted) no longer counts
             opens, self.opens = self.opens, []
             for msg in opens:
                 if msg.get("channel") != channel:
                     continue
-                outside, who = external.is_outside(tuple(msg["peer"]), tuple(msg["local"]), own)
+                peer, local = tuple(msg["peer"]), tuple(msg["local"])
+                outside, who = external.is_outside(peer, local, own)
                 if outside:
                     self.outside.append(who)
+                    self._outside_at.append((peer, local))
                     self.announce(f"outside node connected: {who} ({len(self.outside)} of {want})")
                     self.events.append({"t_wall": self._wall(), "event": "external_connected", "client": who})
             if len(self.outside) >= want:
-                break
+                self._forget_gone()
+                if len(self.outside) >= want:
+                    break
             dead = [n for n in self.nodes.values() if n.exitcode is not None]
             if dead:
-                raise RunFailed("while waiting for the outside nodes, " + self._exit_text(dead[0]))
+                raise RunFailed("while waiting for the outside nodes, " + (self._hub_trouble()
+                                                                          or self._exit_text(dead[0])))
             if time.monotonic() > deadline:
                 names = ", ".join(sc.external.nodes)
                 raise RunFailed(f"external: {want - len(self.outside)} of {want} outside node(s) ({names}) did not "
                                 f"open {channel} on {host}:{port} within {timeout:g} s")
             self._pump(0.1)
+
+    def _forget_gone(self) -> None:
+        """Drop the outside clients whose connection has closed since they opened the channel."""
+        for i in reversed(range(len(self.outside))):
+            peer, local = self._outside_at[i]
+            if external.connected(peer, local):
+                continue
+            who = self.outside.pop(i)
+            del self._outside_at[i]
+            self.announce(f"outside node left: {who} ({len(self.outside)} of {len(self.sc.external.nodes)})")
+            self.events.append({"t_wall": self._wall(), "event": "external_left", "client": who})
 
     def _exit_text(self, node: Node) -> str:
         code = node.exitcode
@@ -462,11 +480,12 @@ class Supervisor:
                             f"their deadline (more than {100 * self.MAX_MISSED_SHARE:.0f} %)")
         late = (s.get("external") or {}).get("late") or {}
         steps = int(s.get("steps", 0))
-        for node, n in late.items():  # lockstep: an outside node that missed most steps' answer time
+        due = (f"answer time {self.sc.external.answer_timeout_s:g} s" if self.sc.timing.mode == "lockstep"
+               else f"deadline: the next SIM_Sync, {1000 * self.sc.dt / self.sc.timing.speedup:g} ms")
+        for node, n in late.items():  # an outside node that missed many steps' answer time (or deadline)
             if steps and n > self.MAX_MISSED_SHARE * steps:
                 raise RunFailed(f"device under test {node}: {n} of {steps} steps ({100 * n / steps:.0f} %) closed "
-                                f"without its answers (answer time {self.sc.external.answer_timeout_s:g} s; more than "
-                                f"{100 * self.MAX_MISSED_SHARE:.0f} %)")
+                                f"without its answers ({due}; more than {100 * self.MAX_MISSED_SHARE:.0f} %)")
 
     def end_early(self) -> None:
         """At a pause: end the run here (the plant writes what ran)."""

@@ -21,6 +21,7 @@ in ``PLANT_CmdMonitor``.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Protocol, cast
 
@@ -94,9 +95,12 @@ class PlantParams:
 
 class PlantStepper:
     def __init__(self, codec: Codec, params: PlantParams, plan: PlantFaults | None = None,
-                 timing: Timing = LOCKSTEP) -> None:
+                 timing: Timing = LOCKSTEP, outside: Iterable[int] = ()) -> None:
+        """``outside``: the followers whose ECU is a device under test (ecusim.external): in lockstep
+        their status, the last of their answers, ends the wait for their command too."""
         self.codec, self.params, self.timing = codec, params, timing
         self.plan = plan
+        self.outside = frozenset(outside)
         self.T = T = params.T
         self.n = n = params.followers
         self.steps = params.steps
@@ -116,6 +120,8 @@ class PlantStepper:
         self.crc_rejects = [0] * n  # per follower, this step
         self.late_cmds = 0  # real time: commands that arrived after their step closed
         self.conflicts = 0  # valid commands of a step that already had one (not applied)
+        self._conflict_at: set[tuple[int, int]] = set()  # (step, vehicle) with a command_conflict event
+        self._conflict_logged: set[int] = set()  # vehicles whose conflicts were logged
         self.misses = 0  # real time: (step, vehicle) commands missing at the deadline
         self.late_answers: dict[str, int] = {}  # lockstep: steps closed without an outside node's answers
         self.late_row: dict[str, tuple[int, int]] = {}  # node -> (last late step, late steps in a row)
@@ -258,10 +264,14 @@ class PlantStepper:
                 self.u[i - 1] = value
             else:  # one command per vehicle and step: the first is applied, the others reported
                 self.conflicts += 1
-                self.events.append({"t": round(k * self.T, 6), "step": k, "event": "command_conflict",
-                                    "vehicle": i, "applied": self.u[i - 1], "ignored": value})
-                log.warning("step %d: a second ECU_AccelCmd_%d (%g, ignored; %g applied)", k, i, value,
-                            self.u[i - 1])
+                if (k, i) not in self._conflict_at:  # one event per vehicle and step (a flood is counted)
+                    self._conflict_at.add((k, i))
+                    self.events.append({"t": round(k * self.T, 6), "step": k, "event": "command_conflict",
+                                        "vehicle": i, "applied": self.u[i - 1], "ignored": value})
+                if i not in self._conflict_logged:  # one log line per vehicle: the rest are in the events
+                    self._conflict_logged.add(i)
+                    log.warning("step %d: a second ECU_AccelCmd_%d (%g, ignored; %g applied); further conflicts "
+                                "are counted (summary.json command_conflicts)", k, i, value, self.u[i - 1])
         elif e2e_ok:
             if counter is not None and self.timing.late_command(counter, k):
                 self.late_cmds += 1  # answered the previous step after its deadline
@@ -296,7 +306,13 @@ class PlantStepper:
     def complete(self) -> bool:
         return ((self.chan_done or not self.expect_chan) and self.status_seen >= self.expect_status
                 and (bool(self.plan) or None not in self.u  # with faults a command may be lost
-                     or all(i in self.waived for i, u in enumerate(self.u, start=1) if u is None)))
+                     or all(self._answered(i) for i, u in enumerate(self.u, start=1) if u is None)))
+
+    def _answered(self, i: int) -> bool:
+        """Follower i sent all it will send for step k without a valid command: its answer time is
+        over, or it is outside and its status (sent after the command) is in: a command it sent
+        failed its E2E check or had another step's counter."""
+        return i in self.waived or i in self.outside and self.record.M[self.core.k, i] != LEADER_MODE
 
     def missing(self) -> str:
         """What step k still waits for (for a timeout report)."""

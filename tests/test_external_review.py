@@ -1,0 +1,254 @@
+"""Outside nodes that misbehave: a device under test whose commands fail their E2E check, one that
+reboots while the run waits for it, one that floods; the channel's and the plant's answer time
+under load. The device is the project's own ECU core behind a raw client (tests/faulty_dut.py)."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import yaml
+from conftest import CONNECT_RE, Raw, up_with_outside
+
+from bus.channel import ChannelCore
+from bus.codec import Codec
+from ecusim import params
+from ecusim.clock import LockstepDriver, Outside
+from ecusim.faults import FaultPlan
+from ecusim.scenario import parse_scenario
+from ecusim.supervisor import RunFailed, Supervisor
+from plant.node import PlantStepper
+
+ROOT = Path(__file__).resolve().parents[1]
+DBC = ROOT / "dbc" / "platoon.dbc"
+CODEC = Codec.load(DBC)
+
+
+def _data(**changes):
+    data = yaml.safe_load((ROOT / "scenarios" / "ngsim.yaml").read_text())
+    data["leader"]["profile"] = str(ROOT / "scenarios" / "data" / "ngsim_i80_leader.csv")
+    data["dbc"] = str(DBC)
+    data["duration"] = 20.0
+    data.update(changes)
+    return data
+
+
+def _scenario(tmp_path, name="ext", **changes):
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(_data(**changes)))
+    return path
+
+
+def _status(i, k):
+    return CODEC.encode(f"ECU_Status_{i}", {"Mode": 0, "Alpha": 1, "Beta": 1, "SpacingError": 0, "RejectedFrames": 0,
+                                            "Step": k, "RadarHold": 0, "EgoHold": 0, "Transfer": 0}, counter=k)
+
+
+def _cmd(i, k, u=0.5, counter=None):
+    return CODEC.encode(f"ECU_AccelCmd_{i}", {"AccelCmd": u}, counter=k if counter is None else counter)
+
+
+def _stepper(sc):
+    return PlantStepper(CODEC, params.plant_params(sc), None, params.timing(sc), [int(n[3:]) for n in
+                                                                                    sc.external.nodes])
+
+
+def _all_but(st, vehicle, k=0):
+    for i in range(1, 10):
+        if i != vehicle:
+            st.handle(_cmd(i, k))
+            st.handle(_status(i, k))
+    st.handle(CODEC.encode("CHAN_Done", {"Step": k, "Delivered": 17, "Dropped": 0}))
+
+
+def _dut(scenario, *args):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def start(host, port, channel):
+        return subprocess.Popen([sys.executable, str(ROOT / "tests" / "faulty_dut.py"), str(scenario), "--host", host,
+                                 "--port", str(port), "--channel", channel, *args], cwd=ROOT, env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return start
+
+
+def _events(folder, kind):
+    return [e for e in map(json.loads, (folder / "events.jsonl").read_text().splitlines()) if e["event"] == kind]
+
+
+# ---- a command that fails its check is an answer, not silence --------------------------------------
+
+@pytest.mark.parametrize("bad", ["crc", "counter"])
+def test_an_outside_ecus_refused_command_does_not_make_the_step_wait(bad):
+    """Its status (the last of its answers) is in: the step is complete without waiting for the
+    answer time, the command is refused as anyone's, and the node is not late."""
+    sc = parse_scenario(_data(external=["ecu3"]), ROOT / "scenarios")
+    st = _stepper(sc)
+    st.begin()
+    _all_but(st, 3)
+    cmd = _cmd(3, 0, counter=15) if bad == "counter" else _cmd(3, 0)
+    if bad == "crc":
+        cmd.data[0] ^= 0xFF
+    st.handle(cmd)
+    assert not st.complete
+    st.handle(_status(3, 0))
+    assert st.complete and st.late_answers == {}
+    assert (st.rejected_cmds, st.stale_cmds) == ((1, 0) if bad == "crc" else (0, 1))
+    # a built-in ECU is still waited for (without faults its command always comes)
+    st2 = _stepper(parse_scenario(_data(), ROOT / "scenarios"))
+    st2.begin()
+    _all_but(st2, 3)
+    st2.handle(_status(3, 0))
+    assert not st2.complete
+
+
+def test_a_run_whose_outside_ecu_sends_bad_crcs_is_not_ended_as_silent(tmp_path):
+    """Before: without a fault in the scenario every step waited the answer time, was counted late
+    and the run ended with 'no answer to the last 50 steps'; with any unrelated fault it completed."""
+    scenario = _scenario(tmp_path, external={"nodes": ["ecu3"], "answer_timeout_s": 0.2})
+    out = tmp_path / "run"
+    up, _ = up_with_outside(scenario, out, _dut(scenario, "--mode", "crc", "--from", "150"), timeout=60)
+    assert up.returncode == 0, up.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["external"]["late"] == {"ecu3": 0} and s["rejected_commands"] == 50
+    assert len(_events(out, "crc_reject")) == 50 and not _events(out, "answer_late")
+    assert "device under test ecu3: answered 200 of 200 steps in time" in up.stdout
+
+
+# ---- a device that reboots while the run waits for it ------------------------------------------------
+
+def test_a_client_that_closes_again_no_longer_counts_as_connected(tmp_path):
+    """Two outside nodes; one device connects, closes, connects again (a reboot): that is one
+    node, not two, and the run does not start without the second."""
+    scenario = _scenario(tmp_path, external={"nodes": ["ecu3", "ecu5"], "connect_timeout_s": 2.0})
+    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(scenario), "--out", str(tmp_path / "run"),
+                           "--port", "0", "--no-figures", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    clients = []
+    try:
+        assert up.stdout is not None
+        for line in up.stdout:
+            m = re.search(CONNECT_RE, line)
+            if m:
+                break
+        first = Raw(int(m.group(2))).rawmode()
+        time.sleep(0.3)  # the supervisor counts it
+        first.close()
+        time.sleep(0.3)
+        clients.append(Raw(int(m.group(2))).rawmode())
+        out, err = up.communicate(timeout=30)
+    finally:
+        for c in clients:
+            c.close()
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+    assert up.returncode == 1, out + err
+    assert "outside node left: " in out
+    assert "external: 1 of 2 outside node(s) (ecu3, ecu5) did not open vcan0" in err
+    assert not (tmp_path / "run" / "trajectory.csv").exists()  # the plant never started
+
+
+# ---- the channel's deadline is for the outside ECU's BSM only -----------------------------------------
+
+def _bsm(j, k):
+    return CODEC.encode(f"V2V_BSM_{j}", {"Position": 10.0 * j, "Accel": 0.0}, counter=k)
+
+
+def test_the_channel_stops_waiting_at_its_deadline_only_for_outside_bsms():
+    sc = parse_scenario(_data(), ROOT / "scenarios")
+    core = ChannelCore(CODEC, params.channel(sc), 9, outside=[3])
+    assert core.handle(_bsm(0, 0)) == []
+    assert core.handle(CODEC.encode("SIM_Sync", {"Step": 0})) == []
+    for j in (1, 4, 5, 6, 7, 8, 9):
+        assert core.handle(_bsm(j, 0)) == []
+    assert core.close() == [] and core.open  # built-in ECU 2's BSM is still waited for
+    assert core.handle(_bsm(3, 0)) == []  # ECU 3's, after its deadline: late
+    out = core.handle(_bsm(2, 0))
+    assert out and out[-1].arbitration_id == CODEC.message("CHAN_Done").frame_id and not core.open
+    assert CODEC.message("V2V_Rx_3_4").frame_id not in {f.arbitration_id for f in out}
+    # without outside nodes (real time) the deadline decides at once
+    rt = ChannelCore(CODEC, params.channel(sc), 9)
+    rt.handle(CODEC.encode("SIM_Sync", {"Step": 0}))
+    assert rt.close()[-1].arbitration_id == CODEC.message("CHAN_Done").frame_id
+
+
+def test_an_answer_time_too_short_for_the_machine_costs_only_the_outside_vehicle(tmp_path):
+    """answer_timeout_s 1 ms: the outside ECU 3 is late in most steps, but the built-in ECUs
+    ahead of it are waited for by the channel as always: vehicles 1 and 2 are the twin's."""
+    scenario = _scenario(tmp_path, external={"nodes": ["ecu3"], "answer_timeout_s": 0.001})
+    out = tmp_path / "run"
+    up, _ = up_with_outside(scenario, out, _dut(scenario), timeout=60)
+    assert up.returncode == 1 and "closed without its answers (answer time 0.001 s" in up.stderr
+    twin = tmp_path / "twin"
+    subprocess.run([sys.executable, "-m", "ecusim.cli", "twin", str(_scenario(tmp_path, "plain")), "--out", str(twin),
+                    "--no-figures"], check=True, capture_output=True, timeout=60, cwd=ROOT)
+
+    def rows(folder, vehicles):
+        t = np.genfromtxt(folder / "trajectory.csv", delimiter=",", names=True, dtype=None, encoding="ascii")
+        return t[np.isin(t["vehicle"], vehicles)]
+
+    assert (rows(out, [0, 1, 2]) == rows(twin, [0, 1, 2])).all()
+
+
+# ---- the plant reads what came in time before it declares the answer time over ------------------------
+
+class _SlowBus:
+    """A bus whose first wait oversleeps the answer time (a loaded machine) while every answer arrives."""
+
+    def __init__(self, frames, oversleep):
+        self.frames, self.oversleep, self.slept = list(frames), oversleep, False
+
+    def recv(self, timeout):
+        if timeout and not self.slept:
+            self.slept = True
+            time.sleep(self.oversleep)
+        return self.frames.pop(0) if self.frames else None
+
+    def send(self, msgs):
+        pass
+
+
+def test_answers_that_came_in_time_are_read_before_the_step_is_declared_late():
+    sc = parse_scenario(_data(external=["ecu3"], duration=0.1), ROOT / "scenarios")
+    st = _stepper(sc)
+    frames = [_cmd(i, 0) for i in range(1, 10)] + [_status(i, 0) for i in range(1, 10)]
+    frames.append(CODEC.encode("CHAN_Done", {"Step": 0, "Delivered": 17, "Dropped": 0}))
+    drv = LockstepDriver(1.0, None, FaultPlan(sc), set(), lambda *a, **k: None, Outside((3,), False, 0.02))
+    drv.drive(st, _SlowBus(frames, 0.05), lambda: None)
+    assert st.done and st.late_answers == {} and not [e for e in st.events if e["event"] == "answer_late"]
+
+
+# ---- a flood ------------------------------------------------------------------------------------------
+
+def test_a_flood_of_duplicate_commands_is_counted_not_logged_frame_by_frame(caplog):
+    sc = parse_scenario(_data(external=["ecu3"]), ROOT / "scenarios")
+    st = _stepper(sc)
+    for k in range(3):
+        st.begin()
+        for _ in range(500):
+            st.handle(_cmd(3, k))
+        _all_but(st, 3, k)
+        st.handle(_status(3, k))
+        assert st.complete
+        st.finish()
+    assert st.conflicts == 3 * 499
+    assert len([e for e in st.events if e["event"] == "command_conflict"]) == 3  # one per step
+    assert len([r for r in caplog.records if "a second ECU_AccelCmd_3" in r.getMessage()]) == 1
+
+
+# ---- the wording of the late rule in real time ------------------------------------------------------
+
+def test_the_late_rule_in_real_time_names_the_deadline_not_the_lockstep_answer_time(tmp_path):
+    sc = parse_scenario(_data(external=["ecu3"], timing={"mode": "realtime", "speedup": 2}), ROOT / "scenarios")
+    sup = Supervisor(sc, CODEC, tmp_path)
+    sup.plant = SimpleNamespace(last={"summary": {"steps": 100, "timing": {"deadline_misses": 30},
+                                                  "external": {"late": {"ecu3": 30}}}})
+    with pytest.raises(RunFailed) as exc:
+        sup._check_deadlines()
+    assert "30 of 100 steps" in str(exc.value) and "50 ms" in str(exc.value) and "answer time" not in str(exc.value)
