@@ -29,6 +29,10 @@ from plant.node import PlantStepper
 
 OnStep = Callable[[], None]
 
+#: an outside node late for more than this share of the run's steps fails it (lockstep: the plant
+#: ends the run then; real time: the supervisor after it, with the deadline misses)
+MAX_LATE_SHARE = 0.10
+
 #: lockstep with outside nodes: frames already received that are read before an answer time is
 #: declared over (a step has ~60; bounded, so that a flooding node cannot hold the step open)
 MAX_DRAIN = 1000
@@ -87,12 +91,20 @@ class LockstepDriver:
 
     def _check_silence(self, stepper: PlantStepper) -> None:
         """An outside node late for as long as a built-in one may be silent (``step_timeout``) ends
-        the run, as a step timeout does."""
-        limit = max(1, math.ceil(self.step_timeout / self.outside.answer_timeout_s))
+        the run, as a step timeout does; so does one late for more than MAX_LATE_SHARE of the run's
+        steps (the run fails then whatever follows: the rest would only wait out answer times)."""
+        answer_s = self.outside.answer_timeout_s
+        limit = max(1, math.ceil(self.step_timeout / answer_s))
         for node, (k, row) in stepper.late_row.items():
             if k == stepper.k and row >= limit:
                 raise StepTimeout(f"device under test {node}: no answer to the last {row} steps "
-                                  f"({self.outside.answer_timeout_s:g} s each), step {stepper.k}")
+                                  f"({answer_s:g} s each), step {stepper.k}")
+        steps = stepper.steps
+        for node, n in stepper.late_answers.items():
+            if n > MAX_LATE_SHARE * steps:
+                raise StepTimeout(f"device under test {node}: {n} of the run's {steps} steps closed without its "
+                                  f"answers by step {stepper.k} (answer time {answer_s:g} s; more than "
+                                  f"{100 * MAX_LATE_SHARE:.0f} %)")
 
     def drive(self, stepper: PlantStepper, bus: can.BusABC, on_step: OnStep) -> None:
         recv, send, handle, control, outside = bus.recv, sender(bus), stepper.handle, self.control, self.outside

@@ -40,6 +40,7 @@ from bus.factory import BusSpec, open_bus
 from bus.hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, check_host
 from bus.stats import frame_bits
 from ecusim import external, params, roles
+from ecusim.clock import MAX_LATE_SHARE
 from ecusim.faults import MEDIUM_KINDS, FaultPlan, describe
 from ecusim.metrics import append_lines, make_folder, write_summary
 from ecusim.proc import Stop, die_with_parent, set_process_name, stop_on_signals
@@ -467,7 +468,7 @@ class Supervisor:
         return None
 
     #: a real-time run in which more than this share of the commands missed their deadline fails
-    MAX_MISSED_SHARE = 0.10
+    MAX_MISSED_SHARE = MAX_LATE_SHARE
 
     def _check_deadlines(self) -> None:
         """Real time: most commands missing their deadline is not a success (README, Real time)."""

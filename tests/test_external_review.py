@@ -19,7 +19,7 @@ from conftest import CONNECT_RE, Raw, up_with_outside
 from bus.channel import ChannelCore
 from bus.codec import Codec
 from ecusim import params
-from ecusim.clock import LockstepDriver, Outside
+from ecusim.clock import LockstepDriver, Outside, StepTimeout
 from ecusim.faults import FaultPlan
 from ecusim.scenario import parse_scenario
 from ecusim.supervisor import RunFailed, Supervisor
@@ -184,7 +184,7 @@ def test_an_answer_time_too_short_for_the_machine_costs_only_the_outside_vehicle
     scenario = _scenario(tmp_path, external={"nodes": ["ecu3"], "answer_timeout_s": 0.001})
     out = tmp_path / "run"
     up, _ = up_with_outside(scenario, out, _dut(scenario), timeout=60)
-    assert up.returncode == 1 and "closed without its answers (answer time 0.001 s" in up.stderr
+    assert up.returncode == 1 and "closed without its answers by step" in up.stderr  # the 10 % rule
     twin = tmp_path / "twin"
     subprocess.run([sys.executable, "-m", "ecusim.cli", "twin", str(_scenario(tmp_path, "plain")), "--out", str(twin),
                     "--no-figures"], check=True, capture_output=True, timeout=60, cwd=ROOT)
@@ -193,7 +193,8 @@ def test_an_answer_time_too_short_for_the_machine_costs_only_the_outside_vehicle
         t = np.genfromtxt(folder / "trajectory.csv", delimiter=",", names=True, dtype=None, encoding="ascii")
         return t[np.isin(t["vehicle"], vehicles)]
 
-    assert (rows(out, [0, 1, 2]) == rows(twin, [0, 1, 2])).all()
+    ran = rows(out, [0, 1, 2])
+    assert len(ran) >= 3 * 15 and (ran == rows(twin, [0, 1, 2])[:len(ran)]).all()
 
 
 # ---- the plant reads what came in time before it declares the answer time over ------------------------
@@ -252,3 +253,30 @@ def test_the_late_rule_in_real_time_names_the_deadline_not_the_lockstep_answer_t
     with pytest.raises(RunFailed) as exc:
         sup._check_deadlines()
     assert "30 of 100 steps" in str(exc.value) and "50 ms" in str(exc.value) and "answer time" not in str(exc.value)
+
+
+# ---- the 10 % rule ends a lockstep run when it is decided ------------------------------------------
+
+def test_an_outside_node_late_for_more_than_a_tenth_of_the_steps_ends_the_run_then():
+    """Late in every other step (never 10 in a row): the run fails once more than 10 % of its
+    steps were late, not after waiting out the answer time of every remaining step (before: the
+    run went on, and with the defaults ran into `up --timeout` without naming the device)."""
+    sc = parse_scenario(_data(external=["ecu3"], duration=3.0), ROOT / "scenarios")  # 30 steps: at most 3 late
+    st = _stepper(sc)
+    drv = LockstepDriver(10.0, None, FaultPlan(sc), set(), lambda *a, **k: None, Outside((3,), False, 0.25))
+    for k in range(6):
+        st.begin()
+        _all_but(st, 3, k)
+        if k % 2:
+            st.handle(_cmd(3, k))
+            st.handle(_status(3, k))
+        else:
+            st.waive([3], False)
+            drv._check_silence(st)
+        st.finish()
+    st.begin()
+    _all_but(st, 3, 6)
+    st.waive([3], False)
+    with pytest.raises(StepTimeout, match=r"device under test ecu3: 4 of the run's 30 steps closed without its "
+                                          r"answers by step 6 .*more than 10 %"):
+        drv._check_silence(st)
