@@ -113,9 +113,10 @@ class LockstepDriver:
                 self._pause(stepper, control)
             send(stepper.begin())
             now = time.monotonic()
-            deadline = now + self.step_timeout
             # outside nodes: past their answer time the step goes on without what they did not send
+            # (the built-in nodes' step timeout counts from then: answer_timeout_s may exceed it)
             answer_by = now + outside.answer_timeout_s if outside else None
+            deadline = now + self.step_timeout + (outside.answer_timeout_s if outside else 0.0)
             while not stepper.complete:
                 now = time.monotonic()
                 if answer_by is not None and now >= answer_by:

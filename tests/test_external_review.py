@@ -280,3 +280,42 @@ def test_an_outside_node_late_for_more_than_a_tenth_of_the_steps_ends_the_run_th
     with pytest.raises(StepTimeout, match=r"device under test ecu3: 4 of the run's 30 steps closed without its "
                                           r"answers by step 6 .*more than 10 %"):
         drv._check_silence(st)
+
+
+# ---- an answer time longer than the step timeout (a device stepped in a debugger) -------------------
+
+class _LateBus:
+    """Every built-in answer at once; the outside ECU 3's after ``delay`` s (None: never)."""
+
+    def __init__(self, k, delay):
+        self.t0, self.delay, self.sent = time.monotonic(), delay, False
+        self.frames = [_cmd(i, k) for i in range(1, 10) if i != 3] + [_status(i, k) for i in range(1, 10) if i != 3]
+        self.frames.append(CODEC.encode("CHAN_Done", {"Step": k, "Delivered": 17, "Dropped": 0}))
+
+    def recv(self, timeout):
+        if self.frames:
+            return self.frames.pop(0)
+        if self.delay is not None and not self.sent and time.monotonic() - self.t0 >= self.delay:
+            self.sent = True
+            self.frames = [_cmd(3, 0), _status(3, 0)]
+            return self.frames.pop(0)
+        time.sleep(min(timeout or 0.0, 0.01))
+        return None
+
+    def send(self, msgs):
+        pass
+
+
+def test_an_answer_time_longer_than_the_step_timeout_is_waited_for():
+    """answer_timeout_s may be up to 60 s, the plant's step timeout is 10 s: before, a device
+    answering after 10 s ended the run with the step timeout ('step 0: no ECU_AccelCmd_3 ...
+    within 10 s') although it was within its answer time."""
+    sc = parse_scenario(_data(external={"nodes": ["ecu3"], "answer_timeout_s": 0.4}, duration=0.1),
+                        ROOT / "scenarios")
+    st = _stepper(sc)
+    drv = LockstepDriver(0.2, None, FaultPlan(sc), set(), lambda *a, **k: None, Outside((3,), False, 0.4))
+    drv.drive(st, _LateBus(0, 0.3), lambda: None)  # in time: after the step timeout, before the answer time
+    assert st.done and st.late_answers == {} and st.record.A[0, 3] == 0.5
+    st = _stepper(sc)
+    with pytest.raises(StepTimeout, match="device under test ecu3: no answer to the last 1 steps"):
+        drv.drive(st, _LateBus(0, None), lambda: None)  # never: its own rule, not the generic timeout
