@@ -230,16 +230,20 @@ class PlantStepper:
     def waive(self, vehicles: list[int], channel: bool) -> None:
         """Lockstep with outside nodes: their answer time for step k is over. The step no longer waits
         for what these followers' ECUs (and the channel, if ``channel``) have not sent; what they
-        send later this step is late. Each one still missing is an ``answer_late`` event."""
+        send later this step is late. Each one whose status (the last of its answers) is still
+        missing is an ``answer_late`` event; one whose status came answered (a command it sent failed
+        its check, or it sent none: the command monitor's, not late)."""
         k = self.core.k
         for i in vehicles:
-            missing = [name for name, gone in ((f"ECU_AccelCmd_{i}", self.u[i - 1] is None),
-                                               (f"ECU_Status_{i}", self.record.M[k, i] == LEADER_MODE)) if gone]
-            if missing and i not in self.waived:
+            if i in self.waived:
+                continue
+            status_in = self.record.M[k, i] != LEADER_MODE
+            if self.u[i - 1] is None or not status_in:
                 self.waived.add(i)
-                if self.record.M[k, i] == LEADER_MODE and not (self.plan and self.plan.ecu_silent(i, k)):
+            if not status_in:
+                if not (self.plan and self.plan.ecu_silent(i, k)):
                     self.expect_status -= 1
-                self._late(f"ecu{i}", missing)
+                self._late(f"ecu{i}", [*([f"ECU_AccelCmd_{i}"] if self.u[i - 1] is None else []), f"ECU_Status_{i}"])
         if channel and not self.chan_done and self.expect_chan:
             self.expect_chan = False
             self._late("channel", ["CHAN_Done"])

@@ -319,3 +319,21 @@ def test_an_answer_time_longer_than_the_step_timeout_is_waited_for():
     st = _stepper(sc)
     with pytest.raises(StepTimeout, match="device under test ecu3: no answer to the last 1 steps"):
         drv.drive(st, _LateBus(0, None), lambda: None)  # never: its own rule, not the generic timeout
+
+
+def test_of_two_outside_ecus_only_the_one_without_its_status_is_late():
+    sc = parse_scenario(_data(external=["ecu3", "ecu5"]), ROOT / "scenarios")
+    st = _stepper(sc)
+    st.begin()
+    for i in (1, 2, 4, 6, 7, 8, 9):
+        st.handle(_cmd(i, 0))
+        st.handle(_status(i, 0))
+    st.handle(CODEC.encode("CHAN_Done", {"Step": 0, "Delivered": 17, "Dropped": 0}))
+    bad = _cmd(3, 0)
+    bad.data[0] ^= 0xFF
+    st.handle(bad)
+    st.handle(_status(3, 0))  # ECU 3 answered (its command failed E2E); ECU 5 sent nothing
+    assert not st.complete
+    st.waive([3, 5], False)
+    assert st.complete and st.late_answers == {"ecu5": 1} and st.rejected_cmds == 1
+    assert [e["node"] for e in st.events if e["event"] == "answer_late"] == ["ecu5"]
