@@ -5,6 +5,7 @@ under load. The device is the project's own ECU core behind a raw client (tests/
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -14,7 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import yaml
-from conftest import CONNECT_RE, Raw, up_with_outside
+from conftest import CONNECT_RE, Raw, default_sigint, up_with_outside
 
 from bus.channel import ChannelCore
 from bus.codec import Codec
@@ -337,3 +338,30 @@ def test_of_two_outside_ecus_only_the_one_without_its_status_is_late():
     st.waive([3, 5], False)
     assert st.complete and st.late_answers == {"ecu5": 1} and st.rejected_cmds == 1
     assert [e["node"] for e in st.events if e["event"] == "answer_late"] == ["ecu5"]
+
+
+# ---- Ctrl-C and SIGTERM while the run waits for the device -------------------------------------------
+
+@pytest.mark.parametrize("sig, status, words", [(signal.SIGINT, 130, "interrupted (Ctrl-C)"),
+                                                 (signal.SIGTERM, 143, "terminated (SIGTERM)")])
+def test_a_signal_while_waiting_for_the_device_ends_every_process_with_one_line(tmp_path, no_orphans, sig, status,
+                                                                                 words):
+    scenario = _scenario(tmp_path, external=["ecu3"])
+    up = subprocess.Popen([sys.executable, "-m", "ecusim.cli", "up", str(scenario), "--out", str(tmp_path / "run"),
+                           "--port", "0", "--no-figures", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint, process_group=0)
+    try:
+        assert up.stdout is not None
+        for line in up.stdout:
+            if line.startswith("waiting up to"):
+                break
+        os.killpg(up.pid, sig)  # a terminal's Ctrl-C reaches the whole foreground group
+        out, err = up.communicate(timeout=20)
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+    assert up.returncode == status
+    assert err.strip().splitlines() == [f"ecu-sim up: run failed: {words}"]
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["complete"] is False and s["external"]["connected"] == []
