@@ -67,6 +67,9 @@ def _child(name: str, target: Callable[..., int], conn: Connection) -> None:
     die_with_parent()
     set_process_name(f"ecu-sim-{name}")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
+    # SIGTERM ends the target (below); before and after it the node is starting or ending, and a
+    # second SIGTERM (a whole process group's, then the supervisor's) must not cut its last reports
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
     def report(event: str, **fields: Any) -> None:
         try:
