@@ -154,6 +154,7 @@ class PlantStepper:
         self.status_seen = 0
         self.chan_done = False
         self.waived: set[int] = set()  # followers whose answers this step no longer waits for
+        self.cmd_frames: set[int] = set()  # followers that sent an ECU_AccelCmd this step (valid or not)
         k, plan = self.core.k, self.plan
         # lockstep waits only for the frames that can come (the plan knows who is silent)
         self.expect_status = self.n if not plan else sum(not plan.ecu_silent(i, k) for i in range(1, self.n + 1))
@@ -259,6 +260,7 @@ class PlantStepper:
     def take_command(self, i: int, value: float, e2e_ok: bool, counter: int | None) -> None:
         """ECU_AccelCmd_i: applied if its E2E check passes and it is step k's (counter k mod 16)."""
         k = self.core.k
+        self.cmd_frames.add(i)
         if i in self.waived:  # its answer time is over
             if e2e_ok:
                 self.late_cmds += 1
@@ -314,9 +316,10 @@ class PlantStepper:
 
     def _answered(self, i: int) -> bool:
         """Follower i sent all it will send for step k without a valid command: its answer time is
-        over, or it is outside and its status (sent after the command) is in: a command it sent
-        failed its E2E check or had another step's counter."""
-        return i in self.waived or i in self.outside and self.record.M[self.core.k, i] != LEADER_MODE
+        over, or it is outside and both its command (which failed its E2E check or had another
+        step's counter) and its status are in."""
+        return i in self.waived or (i in self.outside and i in self.cmd_frames
+                                    and self.record.M[self.core.k, i] != LEADER_MODE)
 
     def missing(self) -> str:
         """What step k still waits for (for a timeout report)."""

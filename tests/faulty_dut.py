@@ -8,6 +8,7 @@ Modes (from step ``--from`` on; ``--at`` lists single steps instead):
   crc       ECU_AccelCmd with a wrong CRC (its status and BSM unchanged)
   counter   ECU_AccelCmd with the counter of the step before
   reorder   ECU_Status, ECU_AccelCmd, V2V_BSM (the contract's order reversed)
+  status-first  V2V_BSM, ECU_Status, ECU_AccelCmd
   silent    no answer at all
   noraw     open the channel, never enter rawmode (and so never answer)
   reboot    after step ``--from``: close, wait ``--down`` s, connect again and answer on
@@ -115,6 +116,8 @@ def main() -> int:
                        if f.arbitration_id == cmd_id else f for f in out]
             elif spoil and a.mode == "reorder":
                 out = out[::-1]
+            elif spoil and a.mode == "status-first":  # BSM, status, command
+                out = [out[0], out[2], out[1]]
             elif spoil and a.mode == "silent":
                 out = []
             elif spoil and a.mode == "delay":

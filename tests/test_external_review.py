@@ -365,3 +365,29 @@ def test_a_signal_while_waiting_for_the_device_ends_every_process_with_one_line(
     assert err.strip().splitlines() == [f"ecu-sim up: run failed: {words}"]
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert s["complete"] is False and s["external"]["connected"] == []
+
+
+def test_a_status_before_the_command_does_not_end_the_wait_for_it():
+    """The refused-command rule needs the command frame itself: a device that sends its status
+    first is still waited for (its command is applied, as before)."""
+    sc = parse_scenario(_data(external=["ecu3"]), ROOT / "scenarios")
+    st = _stepper(sc)
+    st.begin()
+    _all_but(st, 3)
+    st.handle(_status(3, 0))
+    assert not st.complete
+    st.handle(_cmd(3, 0, u=-0.25))
+    assert st.complete and st.u[2] == -0.25
+
+
+def test_answers_in_another_order_still_equal_the_twin(tmp_path):
+    scenario = _scenario(tmp_path, external={"nodes": ["ecu3"], "answer_timeout_s": 0.5})
+    out = tmp_path / "run"
+    up, _ = up_with_outside(scenario, out, _dut(scenario, "--mode", "status-first"), timeout=60)
+    assert up.returncode == 0, up.stderr
+    twin = tmp_path / "twin"
+    subprocess.run([sys.executable, "-m", "ecusim.cli", "twin", str(_scenario(tmp_path, "plain")), "--out", str(twin),
+                    "--no-figures"], check=True, capture_output=True, timeout=60, cwd=ROOT)
+    assert (out / "trajectory.csv").read_bytes() == (twin / "trajectory.csv").read_bytes()
+    s = json.loads((out / "summary.json").read_text())
+    assert s["external"]["late_steps"] == 0 and s["stale_commands"] == 0
