@@ -40,6 +40,7 @@ from bus.factory import BusSpec, open_bus
 from bus.hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, check_host
 from bus.stats import frame_bits
 from ecusim import external, params, roles
+from ecusim.clock import MAX_LATE_SHARE
 from ecusim.faults import MEDIUM_KINDS, FaultPlan, describe
 from ecusim.metrics import append_lines, make_folder, write_summary
 from ecusim.proc import Stop, die_with_parent, set_process_name, stop_on_signals
@@ -66,6 +67,9 @@ def _child(name: str, target: Callable[..., int], conn: Connection) -> None:
     die_with_parent()
     set_process_name(f"ecu-sim-{name}")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
+    # SIGTERM ends the target (below); before and after it the node is starting or ending, and a
+    # second SIGTERM (a whole process group's, then the supervisor's) must not cut its last reports
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
     def report(event: str, **fields: Any) -> None:
         try:
@@ -145,6 +149,7 @@ class Supervisor:
         self.announce = announce or (lambda line: log.info("%s", line))
         self.opens: list[dict] = []  # the hub's reports of clients that opened a channel, not yet looked at
         self.outside: list[str] = []  # the outside clients that connected (address, process)
+        self._outside_at: list[tuple[tuple[str, int], tuple[str, int]]] = []  # ... their (client, hub) addresses
 
     # ---- processes -----------------------------------------------------------------------
 
@@ -287,27 +292,44 @@ class Supervisor:
             self.announce(line)
         want, timeout = len(sc.external.nodes), sc.external.connect_timeout_s
         deadline = time.monotonic() + timeout
-        while len(self.outside) < want:
+        while True:
             own = [os.getpid(), *(n.proc.pid for n in self.nodes.values() if n.proc.pid is not None)]
+            self._forget_gone()  # a client that closed again (a device that rebooted) no longer counts
             opens, self.opens = self.opens, []
             for msg in opens:
                 if msg.get("channel") != channel:
                     continue
-                outside, who = external.is_outside(tuple(msg["peer"]), tuple(msg["local"]), own)
+                peer, local = tuple(msg["peer"]), tuple(msg["local"])
+                outside, who = external.is_outside(peer, local, own)
                 if outside:
                     self.outside.append(who)
+                    self._outside_at.append((peer, local))
                     self.announce(f"outside node connected: {who} ({len(self.outside)} of {want})")
                     self.events.append({"t_wall": self._wall(), "event": "external_connected", "client": who})
             if len(self.outside) >= want:
-                break
+                self._forget_gone()
+                if len(self.outside) >= want:
+                    break
             dead = [n for n in self.nodes.values() if n.exitcode is not None]
             if dead:
-                raise RunFailed("while waiting for the outside nodes, " + self._exit_text(dead[0]))
+                raise RunFailed("while waiting for the outside nodes, " + (self._hub_trouble()
+                                                                          or self._exit_text(dead[0])))
             if time.monotonic() > deadline:
                 names = ", ".join(sc.external.nodes)
                 raise RunFailed(f"external: {want - len(self.outside)} of {want} outside node(s) ({names}) did not "
                                 f"open {channel} on {host}:{port} within {timeout:g} s")
             self._pump(0.1)
+
+    def _forget_gone(self) -> None:
+        """Drop the outside clients whose connection has closed since they opened the channel."""
+        for i in reversed(range(len(self.outside))):
+            peer, local = self._outside_at[i]
+            if external.connected(peer, local):
+                continue
+            who = self.outside.pop(i)
+            del self._outside_at[i]
+            self.announce(f"outside node left: {who} ({len(self.outside)} of {len(self.sc.external.nodes)})")
+            self.events.append({"t_wall": self._wall(), "event": "external_left", "client": who})
 
     def _exit_text(self, node: Node) -> str:
         code = node.exitcode
@@ -449,7 +471,7 @@ class Supervisor:
         return None
 
     #: a real-time run in which more than this share of the commands missed their deadline fails
-    MAX_MISSED_SHARE = 0.10
+    MAX_MISSED_SHARE = MAX_LATE_SHARE
 
     def _check_deadlines(self) -> None:
         """Real time: most commands missing their deadline is not a success (README, Real time)."""
@@ -462,11 +484,12 @@ class Supervisor:
                             f"their deadline (more than {100 * self.MAX_MISSED_SHARE:.0f} %)")
         late = (s.get("external") or {}).get("late") or {}
         steps = int(s.get("steps", 0))
-        for node, n in late.items():  # lockstep: an outside node that missed most steps' answer time
+        due = (f"answer time {self.sc.external.answer_timeout_s:g} s" if self.sc.timing.mode == "lockstep"
+               else f"deadline: the next SIM_Sync, {1000 * self.sc.dt / self.sc.timing.speedup:g} ms")
+        for node, n in late.items():  # an outside node that missed many steps' answer time (or deadline)
             if steps and n > self.MAX_MISSED_SHARE * steps:
                 raise RunFailed(f"device under test {node}: {n} of {steps} steps ({100 * n / steps:.0f} %) closed "
-                                f"without its answers (answer time {self.sc.external.answer_timeout_s:g} s; more than "
-                                f"{100 * self.MAX_MISSED_SHARE:.0f} %)")
+                                f"without its answers ({due}; more than {100 * self.MAX_MISSED_SHARE:.0f} %)")
 
     def end_early(self) -> None:
         """At a pause: end the run here (the plant writes what ran)."""

@@ -21,6 +21,7 @@ in ``PLANT_CmdMonitor``.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Protocol, cast
 
@@ -94,9 +95,12 @@ class PlantParams:
 
 class PlantStepper:
     def __init__(self, codec: Codec, params: PlantParams, plan: PlantFaults | None = None,
-                 timing: Timing = LOCKSTEP) -> None:
+                 timing: Timing = LOCKSTEP, outside: Iterable[int] = ()) -> None:
+        """``outside``: the followers whose ECU is a device under test (ecusim.external): in lockstep
+        their status, the last of their answers, ends the wait for their command too."""
         self.codec, self.params, self.timing = codec, params, timing
         self.plan = plan
+        self.outside = frozenset(outside)
         self.T = T = params.T
         self.n = n = params.followers
         self.steps = params.steps
@@ -116,6 +120,8 @@ class PlantStepper:
         self.crc_rejects = [0] * n  # per follower, this step
         self.late_cmds = 0  # real time: commands that arrived after their step closed
         self.conflicts = 0  # valid commands of a step that already had one (not applied)
+        self._conflict_at: set[tuple[int, int]] = set()  # (step, vehicle) with a command_conflict event
+        self._conflict_logged: set[int] = set()  # vehicles whose conflicts were logged
         self.misses = 0  # real time: (step, vehicle) commands missing at the deadline
         self.late_answers: dict[str, int] = {}  # lockstep: steps closed without an outside node's answers
         self.late_row: dict[str, tuple[int, int]] = {}  # node -> (last late step, late steps in a row)
@@ -148,6 +154,7 @@ class PlantStepper:
         self.status_seen = 0
         self.chan_done = False
         self.waived: set[int] = set()  # followers whose answers this step no longer waits for
+        self.cmd_frames: set[int] = set()  # followers that sent an ECU_AccelCmd this step (valid or not)
         k, plan = self.core.k, self.plan
         # lockstep waits only for the frames that can come (the plan knows who is silent)
         self.expect_status = self.n if not plan else sum(not plan.ecu_silent(i, k) for i in range(1, self.n + 1))
@@ -224,16 +231,20 @@ class PlantStepper:
     def waive(self, vehicles: list[int], channel: bool) -> None:
         """Lockstep with outside nodes: their answer time for step k is over. The step no longer waits
         for what these followers' ECUs (and the channel, if ``channel``) have not sent; what they
-        send later this step is late. Each one still missing is an ``answer_late`` event."""
+        send later this step is late. Each one whose status (the last of its answers) is still
+        missing is an ``answer_late`` event; one whose status came answered (a command it sent failed
+        its check, or it sent none: the command monitor's, not late)."""
         k = self.core.k
         for i in vehicles:
-            missing = [name for name, gone in ((f"ECU_AccelCmd_{i}", self.u[i - 1] is None),
-                                               (f"ECU_Status_{i}", self.record.M[k, i] == LEADER_MODE)) if gone]
-            if missing and i not in self.waived:
+            if i in self.waived:
+                continue
+            status_in = self.record.M[k, i] != LEADER_MODE
+            if self.u[i - 1] is None or not status_in:
                 self.waived.add(i)
-                if self.record.M[k, i] == LEADER_MODE and not (self.plan and self.plan.ecu_silent(i, k)):
+            if not status_in:
+                if not (self.plan and self.plan.ecu_silent(i, k)):
                     self.expect_status -= 1
-                self._late(f"ecu{i}", missing)
+                self._late(f"ecu{i}", [*([f"ECU_AccelCmd_{i}"] if self.u[i - 1] is None else []), f"ECU_Status_{i}"])
         if channel and not self.chan_done and self.expect_chan:
             self.expect_chan = False
             self._late("channel", ["CHAN_Done"])
@@ -249,6 +260,7 @@ class PlantStepper:
     def take_command(self, i: int, value: float, e2e_ok: bool, counter: int | None) -> None:
         """ECU_AccelCmd_i: applied if its E2E check passes and it is step k's (counter k mod 16)."""
         k = self.core.k
+        self.cmd_frames.add(i)
         if i in self.waived:  # its answer time is over
             if e2e_ok:
                 self.late_cmds += 1
@@ -258,10 +270,14 @@ class PlantStepper:
                 self.u[i - 1] = value
             else:  # one command per vehicle and step: the first is applied, the others reported
                 self.conflicts += 1
-                self.events.append({"t": round(k * self.T, 6), "step": k, "event": "command_conflict",
-                                    "vehicle": i, "applied": self.u[i - 1], "ignored": value})
-                log.warning("step %d: a second ECU_AccelCmd_%d (%g, ignored; %g applied)", k, i, value,
-                            self.u[i - 1])
+                if (k, i) not in self._conflict_at:  # one event per vehicle and step (a flood is counted)
+                    self._conflict_at.add((k, i))
+                    self.events.append({"t": round(k * self.T, 6), "step": k, "event": "command_conflict",
+                                        "vehicle": i, "applied": self.u[i - 1], "ignored": value})
+                if i not in self._conflict_logged:  # one log line per vehicle: the rest are in the events
+                    self._conflict_logged.add(i)
+                    log.warning("step %d: a second ECU_AccelCmd_%d (%g, ignored; %g applied); further conflicts "
+                                "are counted (summary.json command_conflicts)", k, i, value, self.u[i - 1])
         elif e2e_ok:
             if counter is not None and self.timing.late_command(counter, k):
                 self.late_cmds += 1  # answered the previous step after its deadline
@@ -296,7 +312,14 @@ class PlantStepper:
     def complete(self) -> bool:
         return ((self.chan_done or not self.expect_chan) and self.status_seen >= self.expect_status
                 and (bool(self.plan) or None not in self.u  # with faults a command may be lost
-                     or all(i in self.waived for i, u in enumerate(self.u, start=1) if u is None)))
+                     or all(self._answered(i) for i, u in enumerate(self.u, start=1) if u is None)))
+
+    def _answered(self, i: int) -> bool:
+        """Follower i sent all it will send for step k without a valid command: its answer time is
+        over, or it is outside and both its command (which failed its E2E check or had another
+        step's counter) and its status are in."""
+        return i in self.waived or (i in self.outside and i in self.cmd_frames
+                                    and self.record.M[self.core.k, i] != LEADER_MODE)
 
     def missing(self) -> str:
         """What step k still waits for (for a timeout report)."""
