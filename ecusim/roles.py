@@ -292,8 +292,12 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
             extra["timing"] = timing_summary
         if outside:
             late = dict(stepper.late_answers)  # lockstep: steps closed without their answers
-            for ev in stepper.events:  # real time: their commands that missed the deadline
-                if ev["event"] == "deadline_miss" and ev["vehicle"] in outside.vehicles:
+            # real time: their commands that missed the deadline, but not those that came in time
+            # and failed their E2E check (wrong, not late: crc_reject events)
+            refused = {(ev["step"], ev["vehicle"]) for ev in stepper.events if ev["event"] == "crc_reject"}
+            for ev in stepper.events:
+                if (ev["event"] == "deadline_miss" and ev["vehicle"] in outside.vehicles
+                        and (ev["step"], ev["vehicle"]) not in refused):
                     late[f"ecu{ev['vehicle']}"] = late.get(f"ecu{ev['vehicle']}", 0) + 1
             extra["external"] = {"nodes": list(sc.external.nodes), "late_steps": sum(late.values()),
                                  "late": {n: late.get(n, 0) for n in sc.external.nodes}}

@@ -317,7 +317,7 @@ class Supervisor:
             if time.monotonic() > deadline:
                 names = ", ".join(sc.external.nodes)
                 raise RunFailed(f"external: {want - len(self.outside)} of {want} outside node(s) ({names}) did not "
-                                f"open {channel} on {host}:{port} within {timeout:g} s")
+                                f"open {channel} in rawmode on {host}:{port} within {timeout:g} s")
             self._pump(0.1)
 
     def _forget_gone(self) -> None:

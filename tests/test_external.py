@@ -270,6 +270,6 @@ def test_an_outside_node_that_never_connects_is_one_line(tmp_path):
                           cwd=ROOT)
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines()[-1].startswith(
-        "ecu-sim up: run failed: external: 1 of 1 outside node(s) (ecu3) did not open vcan0 on 127.0.0.1:")
+        "ecu-sim up: run failed: external: 1 of 1 outside node(s) (ecu3) did not open vcan0 in rawmode on 127.0.0.1:")
     assert "within 0.5 s" in proc.stderr and "Traceback" not in proc.stderr
     assert "device under test ecu3: connect to socketcand 127.0.0.1:" in proc.stdout
