@@ -71,19 +71,25 @@ def _proc_addr(addr: str, port: int) -> str:
     return "".join(f"{int.from_bytes(w, 'little'):08X}" for w in words) + f":{port:04X}"
 
 
-def _proc(peer: tuple[str, int], local: tuple[str, int]) -> PeerSocket | None:
-    path = "/proc/net/tcp6" if _family(peer[0]) == socket.AF_INET6 else "/proc/net/tcp"
-    want_local, want_remote = _proc_addr(*peer), _proc_addr(*local)
+def _proc_row(addr: tuple[str, int], remote: tuple[str, int]) -> list[str] | None:
+    """The ``/proc/net/tcp`` (``tcp6``) row of the socket at ``addr`` connected to ``remote``."""
+    path = "/proc/net/tcp6" if _family(addr[0]) == socket.AF_INET6 else "/proc/net/tcp"
+    want_local, want_remote = _proc_addr(*addr), _proc_addr(*remote)
     try:
         with open(path, encoding="ascii") as f:
             next(f, None)
             for line in f:
                 cols = line.split()
-                if len(cols) > 7 and cols[1] == want_local and cols[2] == want_remote:
-                    return int(cols[7]), int(cols[4].split(":")[1], 16)
+                if len(cols) > 9 and cols[1] == want_local and cols[2] == want_remote:
+                    return cols
     except OSError:
         return None
     return None
+
+
+def _proc(peer: tuple[str, int], local: tuple[str, int]) -> PeerSocket | None:
+    cols = _proc_row(peer, local)
+    return None if cols is None else (int(cols[7]), int(cols[4].split(":")[1], 16))
 
 
 def peer_socket(peer: tuple[str, int], local: tuple[str, int]) -> PeerSocket | None:
@@ -102,18 +108,8 @@ def socket_inode(addr: tuple[str, int], remote: tuple[str, int]) -> int | None:
     """The inode of the TCP socket at ``addr`` connected to ``remote`` (from ``/proc/net/tcp`` /
     ``tcp6``), or None if there is none (or it is closed): with :func:`owning_pid`, which process
     made a connection."""
-    path = "/proc/net/tcp6" if _family(addr[0]) == socket.AF_INET6 else "/proc/net/tcp"
-    want_local, want_remote = _proc_addr(*addr), _proc_addr(*remote)
-    try:
-        with open(path, encoding="ascii") as f:
-            next(f, None)
-            for line in f:
-                cols = line.split()
-                if len(cols) > 9 and cols[1] == want_local and cols[2] == want_remote:
-                    return int(cols[9]) or None  # 0: closed, no process holds it (TIME_WAIT)
-    except OSError:
-        return None
-    return None
+    cols = _proc_row(addr, remote)
+    return None if cols is None else int(cols[9]) or None  # 0: closed, no process holds it (TIME_WAIT)
 
 
 def owning_pid(inode: int, pids: Iterable[int]) -> int | None:

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
 from bus.hub import Hub
 from bus.hub_process import HubProcess
@@ -263,3 +264,20 @@ def up_with_outside(scenario, out, start, *extra: str, timeout: float = 120.0,
                 p.kill()
                 p.wait()
     return subprocess.CompletedProcess(up.args, up.returncode, "".join(lines), stderr), procs
+
+
+def ngsim_data(**changes) -> dict:
+    """scenarios/ngsim.yaml as a mapping, 20 s long, its paths absolute, top-level keys replaced."""
+    data = yaml.safe_load((ROOT / "scenarios" / "ngsim.yaml").read_text())
+    data["leader"]["profile"] = str(ROOT / "scenarios" / "data" / "ngsim_i80_leader.csv")
+    data["dbc"] = str(ROOT / "dbc" / "platoon.dbc")
+    data["duration"] = 20.0
+    data.update(changes)
+    return data
+
+
+def ngsim_scenario(tmp_path, name="ext", **changes) -> Path:
+    """:func:`ngsim_data` written to ``tmp_path/NAME.yaml``."""
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(ngsim_data(**changes)))
+    return path

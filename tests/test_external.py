@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
+from conftest import ngsim_data as _data
+from conftest import ngsim_scenario as _scenario
 from conftest import up_with_outside
 
 from bus.codec import Codec
@@ -26,21 +27,6 @@ from plant.node import PlantStepper
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "platoon.dbc"
-
-
-def _data(**changes):
-    data = yaml.safe_load((ROOT / "scenarios" / "ngsim.yaml").read_text())
-    data["leader"]["profile"] = str(ROOT / "scenarios" / "data" / "ngsim_i80_leader.csv")
-    data["dbc"] = str(DBC)
-    data["duration"] = 20.0
-    data.update(changes)
-    return data
-
-
-def _scenario(tmp_path, name="ext", **changes):
-    path = tmp_path / f"{name}.yaml"
-    path.write_text(yaml.safe_dump(_data(**changes)))
-    return path
 
 
 def _refused(**changes) -> str:

@@ -14,8 +14,9 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import yaml
 from conftest import CONNECT_RE, Raw, default_sigint, up_with_outside
+from conftest import ngsim_data as _data
+from conftest import ngsim_scenario as _scenario
 
 from bus.channel import ChannelCore
 from bus.codec import Codec
@@ -29,21 +30,6 @@ from plant.node import PlantStepper
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "platoon.dbc"
 CODEC = Codec.load(DBC)
-
-
-def _data(**changes):
-    data = yaml.safe_load((ROOT / "scenarios" / "ngsim.yaml").read_text())
-    data["leader"]["profile"] = str(ROOT / "scenarios" / "data" / "ngsim_i80_leader.csv")
-    data["dbc"] = str(DBC)
-    data["duration"] = 20.0
-    data.update(changes)
-    return data
-
-
-def _scenario(tmp_path, name="ext", **changes):
-    path = tmp_path / f"{name}.yaml"
-    path.write_text(yaml.safe_dump(_data(**changes)))
-    return path
 
 
 def _status(i, k):
