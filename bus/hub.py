@@ -81,6 +81,7 @@ Robustness rules (DESIGN section 2; issue 11):
 from __future__ import annotations
 
 import asyncio
+import binascii
 import collections
 import dataclasses
 import fcntl
@@ -99,6 +100,7 @@ from typing import Any, TypeAlias, cast
 
 import can
 
+from bus.attack import AttackConfig, Attacker
 from bus.errors import HubError
 from bus.hub_medium import ChannelMedium, MediumConfig
 from bus.hub_protocol import (
@@ -349,7 +351,7 @@ _Out: TypeAlias = "tuple[_Client | None, bytes, bytes, _Client | None, frozenset
 class _Channel:
     __slots__ = ("name", "receivers", "batch", "dirty", "frames", "bytes", "dropped", "clients",
                  "clients_total", "ids", "throttled", "ids_other", "lagging", "paused", "recheck", "error_frames",
-                 "medium", "mout")
+                 "medium", "mout", "attacker")
 
     def __init__(self, name: str):
         self.name = name
@@ -365,6 +367,8 @@ class _Channel:
         #: the CAN medium (bus.hub_medium), None: the ideal medium (instant broadcast)
         self.medium: ChannelMedium | None = None
         self.mout: list[_Out] = []  # the medium's lines since the last flush, in order
+        #: the attacker node of an attack run (bus.attack): it sees the channel's frames in order
+        self.attacker: Attacker | None = None
 
     def count(self, idnorm: bytes, dlc: int) -> None:
         """One frame of this ID in the per-ID counters (the hot path in data_received inlines it)."""
@@ -520,6 +524,13 @@ class _Client(asyncio.BufferedProtocol):
         if ch is not None and ch.medium is not None:
             self._medium_tokens(tokens, ch, ch.medium)
             return
+        if ch is not None and ch.attacker is not None:
+            self._attack_tokens(tokens, ch, ch.attacker)
+            return
+        self._ideal_tokens(tokens, ch)
+
+    def _ideal_tokens(self, tokens: list[bytes], ch: _Channel | None) -> None:
+        """The ideal medium: each frame to every other client of the channel, in the read's order."""
         lines: list[bytes] = []
         ids: list[bytes] = []
         stamp = STAMP_FORMAT % time.time()
@@ -564,6 +575,27 @@ class _Client(asyncio.BufferedProtocol):
             if self.heavy and ch.lagging:
                 self.hub._throttle(self, ch)
             self.hub._enqueue(ch, self, b"".join(lines), n, lines, ids)
+
+    # -- an attack run on the ideal medium: the attacker's frames right after their trigger
+    def _attack_tokens(self, tokens: list[bytes], ch: _Channel, attacker: Attacker) -> None:
+        listen, start = attacker.listen, 0
+        for i, tok in enumerate(tokens):
+            parts = tok.split()
+            if not (len(parts) > 3 and parts[1] == b"send" and parts[0] == b"<" and len(tok) <= MAX_LINE):
+                continue
+            frame = parse_send(parts)
+            if frame is None or len(frame[0]) != 3 or int(frame[0], 16) not in listen:
+                continue
+            injected = attacker.see(can.Message(arbitration_id=int(frame[0], 16), is_extended_id=False,
+                                                data=bytes.fromhex(frame[2].decode("ascii"))))
+            if injected:
+                self._ideal_tokens(tokens[start:i + 1], ch)
+                start = i + 1
+                if self.closing or self.channel is not ch:
+                    return
+                self.hub._inject(ch, injected)
+        if start < len(tokens):
+            self._ideal_tokens(tokens[start:], ch)
 
     # -- the CAN medium (bus.hub_medium): frames go to the model, not straight to the others
     def _medium_tokens(self, tokens: list[bytes], ch: _Channel, med: ChannelMedium) -> None:
@@ -808,7 +840,8 @@ class Hub:
                  max_pending: int = MAX_PENDING, fair_rate: float = FAIR_RATE, fair_burst: float = FAIR_BURST,
                  fair_queue: int = FAIR_QUEUE,
                  lag_grace: float = LAG_GRACE, sndbuf: int = SNDBUF, same_user: bool = True,
-                 medium: MediumConfig | None = None, on_open: OnOpen | None = None):
+                 medium: MediumConfig | None = None, on_open: OnOpen | None = None,
+                 attack: AttackConfig | None = None):
         check_host(host, allow_remote)
         self.allow = parse_allow_list(allow_remote)
         self.host = host
@@ -827,6 +860,8 @@ class Hub:
         self.uid: int | None = os.geteuid() if same_user else None
         #: every channel's CAN medium (bus.hub_medium); None: the ideal medium
         self.medium = medium
+        #: the attacks of a run (bus.attack), on the channel they name; None: none
+        self.attack = attack
         #: told of every client that opened a channel and asked for its frames (``< rawmode >``):
         #: (channel, the client's address, the hub's)
         self.on_open = on_open
@@ -896,6 +931,15 @@ class Hub:
             return {}
         return {"p50": 1000 * lat[len(lat) // 2], "p99": 1000 * lat[min(len(lat) - 1, int(0.99 * len(lat)))],
                 "max": 1000 * lat[-1], "frames": len(lat)}
+
+    def attack_counts(self) -> dict[int, int]:
+        """Per attack (its fault number): frames injected, falsified seen, error frames caused (bus.attack)."""
+        out: dict[int, int] = {}
+        for ch in self._channels.values():
+            if ch.attacker is not None:
+                for index, n in ch.attacker.counts.items():
+                    out[index] = out.get(index, 0) + n
+        return out
 
     def can_events(self) -> list[dict]:
         """The CAN medium's ``can_state`` events of every channel (lockstep), in time order."""
@@ -1039,8 +1083,11 @@ class Hub:
                 if len(self._channels) >= MAX_CHANNELS:
                     return False
             ch = self._channels[name] = _Channel(name)
+            if self.attack is not None and name == self.attack.channel:
+                ch.attacker = Attacker(self.attack)
             if self.medium is not None:
-                ch.medium = ChannelMedium(self.medium, self._loop, self._emitter(ch), time.time())
+                ch.medium = ChannelMedium(self.medium, self._loop, self._emitter(ch), time.time(),
+                                          attacker=ch.attacker)
         ch.clients += 1
         ch.clients_total += 1
         c.channel = ch
@@ -1063,6 +1110,20 @@ class Hub:
             if self._flush_handle is None:
                 # after every socket that was readable in this loop iteration: one write per client
                 self._flush_handle = self._loop.call_soon(self._flush)
+
+    def _inject(self, ch: _Channel, frames: list[can.Message]) -> None:
+        """The attacker's frames (no sender: every client gets them), after what was read so far."""
+        stamp = STAMP_FORMAT % time.time()
+        lines, ids, nbytes = [], [], 0
+        for f in frames:
+            idnorm, data = b"%03X" % f.arbitration_id, bytes(f.data)
+            lines.append(FRAME_LINE % (idnorm, stamp, binascii.hexlify(data).upper()))
+            ids.append(idnorm)
+            ch.count(idnorm, len(data))
+            nbytes += len(data)
+        ch.frames += len(lines)
+        ch.bytes += nbytes
+        self._enqueue(ch, None, b"".join(lines), len(lines), lines, ids)
 
     def _emitter(self, ch: _Channel) -> Any:
         """The medium's output for channel ``ch``: its lines join ``ch.mout`` in order."""

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import can
 
+from bus.attack import NAME as ATTACKER_NAME
+from bus.attack import Attacker, ErrorChain
 from bus.can_error import CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_PROT, CAN_ERR_RESTARTED
 from bus.hub_protocol import FRAME_LINE, MARK_LINE, STAMP_FORMAT, error_line
 from bus.medium import CanMedium, Delivered, ErrorFrame, ErrorSource, MediumParams, StateChange
@@ -41,6 +43,8 @@ log = logging.getLogger(__name__)
 #: filters, the one client it is for or None = everyone but the sender, clients that must not get it)
 Emit = Callable[[Hashable | None, bytes, bytes, Hashable | None, frozenset[Hashable]], None]
 
+#: the attacker's key among the participants (it is no client: bus.attack)
+ATTACKER = "attacker"
 #: lockstep: a wake at most this far (simulated s) ahead of the clock
 MAX_WAKE_AHEAD_S = 10.0
 #: lockstep: wall-clock s the simulated time may stand still before the hub names who holds it
@@ -77,9 +81,13 @@ class ChannelMedium:
     """The medium of one channel. The hub calls :meth:`frame` for each client send and the
     participation methods for the extension lines; the callbacks write."""
 
-    def __init__(self, cfg: MediumConfig, loop: asyncio.AbstractEventLoop, emit: Emit, epoch_wall: float) -> None:
+    def __init__(self, cfg: MediumConfig, loop: asyncio.AbstractEventLoop, emit: Emit, epoch_wall: float, *,
+                 attacker: Attacker | None = None) -> None:
+        """``attacker``: the attacker node of an attack run (bus.attack), a node of this medium."""
         self.cfg, self.loop, self.p = cfg, loop, cfg.params
-        self.med = CanMedium(cfg.params, cfg.errors)
+        self.attacker = attacker
+        self.med = CanMedium(cfg.params, cfg.errors if attacker is None else ErrorChain(cfg.errors, attacker))
+        self.pending: list[can.Message] = []  # lockstep: the attacker's frames until its mark
         self.emit = emit
         self.epoch_mono = loop.time()
         self.epoch_wall = 0.0 if cfg.lockstep else epoch_wall
@@ -110,6 +118,9 @@ class ChannelMedium:
                 self.clock.timer(at, babbling(self.med, BABBLER, fid))
             for at, node in cfg.recover:
                 self.clock.timer(at, recovery(self.med, node))
+            if attacker is not None:  # a participant with delay 0 (bus.attack)
+                self.clock.join(ATTACKER, ATTACKER_NAME, 0, attacker.triggers)
+                self.clock.done(ATTACKER)
 
     # ---- clients ---------------------------------------------------------------------------
 
@@ -272,6 +283,18 @@ class ChannelMedium:
     # ---- the clock's Output (bus.simclock) and real time's deliveries ----------------------
 
     def deliver(self, sender: Hashable | None, frame: can.Message, t: int, in_band: bool) -> None:
+        attacker = self.attacker
+        if attacker is not None and sender is not ATTACKER:
+            if sender is None:  # the babbler's (dos_flood)
+                attacker.flooded(t)
+            injected = attacker.see(frame)
+            if injected and self.clock is not None:
+                self.pending += injected  # released at its mark (delay 0)
+            for f in injected if self.clock is None else ():  # real time: queued at once
+                if self.med.submit(ATTACKER_NAME, f, max(t, self.med.now)):
+                    self.owner[id(f)] = ATTACKER
+                else:
+                    self.refused += 1
         skip: frozenset[Hashable] = frozenset()
         if in_band and self.offline:  # a bus-off node's client gets no vehicle frame
             skip = frozenset(self.by_name[n] for n in self.offline if n in self.by_name)
@@ -299,6 +322,14 @@ class ChannelMedium:
             self.emit(None, error_line(cls, self.stamp(ev.t)), b"%08X" % cls, client, frozenset())
 
     def mark(self, key: Hashable, t: int) -> None:
+        if key is ATTACKER:
+            assert self.clock is not None  # marks are lockstep's
+            frames, self.pending = self.pending, []
+            for f in frames:
+                if not self.clock.submit(ATTACKER, f):
+                    self.refused += 1
+            self.clock.done(ATTACKER)
+            return
         self.emit(None, MARK_LINE % t, b"", key, frozenset())
 
     def _watch(self) -> None:

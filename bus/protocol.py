@@ -33,6 +33,8 @@ ID_V2V_BSM = 0x400
 ID_V2V_RX = 0x480
 ID_STATUS = 0x600
 ID_CMD_MONITOR = 0x640
+#: the dos_flood attack's frames: the highest priority an 11-bit ID has (issue 14)
+ID_DOS_FLOOD = 0x000
 #: the test bench's own frames (the step clock, the channel's done, fault announcements): out of
 #: band of the CAN medium (DBC attribute ``BenchFrame`` = 1), never vehicle traffic
 BENCH_IDS = frozenset({ID_SIM_SYNC, ID_CHAN_DONE, ID_SIM_FAULT})
@@ -117,9 +119,12 @@ MONITOR_CHOICES = {MONITOR_OK: "OK", MONITOR_HOLD: "HOLD", MONITOR_DECEL: "DECEL
 FAULT_KIND_CODES = {"link_down": 1, "v2v_blackout": 2, "burst_loss": 3, "v2v_delay": 4, "ecu_crash": 5,
                     "ecu_hang": 6, "ecu_restart": 7, "frame_corrupt": 8, "frame_drop": 9, "babbling_node": 10,
                     "node_bus_off": 11, "radar_dropout": 12, "radar_noise": 13,
-                    "bit_errors": 14}
+                    "bit_errors": 14, "spoof": 15, "replay": 16, "falsify": 17, "dos_flood": 18,
+                    "bus_off_attack": 19}
 FAULT_KINDS = tuple(FAULT_KIND_CODES)
 FAULT_KIND_CHOICES = {code: name.upper() for name, code in FAULT_KIND_CODES.items()}
+#: the attacks of issue 14 (an attacker node on the bus; falsify: an insider ECU)
+ATTACK_KINDS = ("spoof", "replay", "falsify", "dos_flood", "bus_off_attack")
 #: faults the supervisor carries out on processes (the plant pauses at their edges in lockstep)
 PROCESS_KINDS = ("ecu_crash", "ecu_hang", "ecu_restart", "babbling_node", "node_bus_off")
 #: SIM_Fault Phase values

@@ -13,6 +13,10 @@ cut connection loses what the core had received), a hung ECU's frames queue up a
 when it continues, with nothing answered for the steps it slept through.  ``babbling_node``
 and ``v2v_delay`` need a bus or a wall clock and act only over the real bus.
 
+An attack run has the attacker node (bus.attack): it sees every frame in the engine's order and
+its frames go right after their trigger, before anything already queued (on the CAN medium: a
+participant of the schedule with delay 0), as the hub runs it in ``ecu-sim up``.
+
 This engine is the reference of the twin (:mod:`ecusim.twin`): the twin runs its fault-free
 steps on a fast path and every other step here, on the same core objects, and the tests
 assert that the twin equals this engine for every fault kind.
@@ -25,11 +29,14 @@ from collections.abc import Callable
 
 import can
 
+from bus import attack
+from bus.attack import Attacker, ErrorChain
 from bus.channel import ChannelCore
 from bus.codec import Codec
 from bus.errors import RunError
 from bus.hub_medium import can_state_event
 from bus.medium import CanMedium, Delivered, ErrorFrame, MediumParams, StateChange
+from bus.protocol import ATTACK_KINDS
 from bus.simclock import BABBLER, Deadline, SimClock, babbling, recovery
 from ecu.node import EcuCore
 from ecusim import params
@@ -40,6 +47,7 @@ from plant.node import PlantStepper
 
 Node = ChannelCore | EcuCore
 PLANT = -1  # the plant's key in the medium's schedule (the channel is 0, ECU i is i)
+ATTACKER = -2  # the attacker's (issue 14: bus.attack)
 Progress = Callable[[int, int], None]
 
 
@@ -63,6 +71,9 @@ class FrameEngine:
         self.held: list[list[can.Message]] = [[] for _ in range(n + 1)]  # frames queued for a hung ECU
         self._route()
         self.frames = 0  # frames that went over the (in-process) bus
+        #: the attacker node (bus.attack), None: no attack in the plan
+        self.attacker: Attacker | None = None
+        self._attack_changed()
         #: the CAN medium (bus.medium: can) in simulated time, else None (the ideal medium)
         self.medium: CanMedium | None = None
         #: with ``record_deliveries`` on the CAN medium: every frame the medium delivered, in time
@@ -71,6 +82,8 @@ class FrameEngine:
         mp = params.medium(sc, codec)
         if mp is not None:
             self._start_medium(mp)
+            if self.attacker is not None:
+                self._join_attacker()
             if record_deliveries:
                 self.clock.on_delivered = self.deliveries.append
 
@@ -101,7 +114,31 @@ class FrameEngine:
         """Add a fault; without a start it begins with the next step. Returns its description."""
         a = self.plan.add(fault, now=self.k)
         self.stepper.step_changed()
+        if a.kind in ATTACK_KINDS:
+            self._attack_changed()
+            if self.medium is not None:
+                self._join_attacker()
         return a.describe()
+
+    def _attack_changed(self) -> None:
+        """The attacker for the plan's attacks (its state so far is kept: it has seen the bus)."""
+        specs = self.plan.attack_specs()
+        if not specs:
+            return
+        mp = params.medium(self.sc, self.codec)
+        period = None if mp is None else params.phases(self.sc, mp).period
+        old = self.attacker
+        self.attacker = Attacker(attack.AttackConfig(self.codec, specs, self.sc.seed, period=period))
+        if old is not None:
+            self.attacker.adopt(old)
+
+    def _join_attacker(self) -> None:
+        """The attacker takes part in the medium's schedule (again, with the triggers of its attacks)."""
+        assert self.attacker is not None
+        self.clock.leave(ATTACKER)
+        self.clock.join(ATTACKER, attack.NAME, 0, self.attacker.triggers)
+        self.clock.done(ATTACKER)
+        self.errors.second = self.attacker
 
     def process_faults(self, k: int) -> None:
         """Carry out the process faults of step k's edges on the cores (the supervisor's job over
@@ -141,14 +178,18 @@ class FrameEngine:
             return
         k, stepper, nodes, state, readers = self.k, self.stepper, self.nodes, self.state, self.readers
         self.process_faults(k)
-        plant_reads = self.plant_reads
-        queue: deque[tuple[int, can.Message]] = deque((-1, f) for f in stepper.begin())
+        plant_reads, attacker = self.plant_reads, self.attacker
+        queue: deque[tuple[int, can.Message]] = deque((PLANT, f) for f in stepper.begin())
         while queue:
             sender, frame = queue.popleft()
             self.frames += 1
             fid = frame.arbitration_id
-            if sender >= 0 and fid in plant_reads:
+            if sender != PLANT and fid in plant_reads:
                 stepper.handle(frame)
+            if attacker is not None and sender != ATTACKER:  # its frames go right after the trigger
+                injected = attacker.see(frame)
+                if injected:
+                    queue.extendleft((ATTACKER, f) for f in reversed(injected))
             for j in readers.get(fid, ()):
                 if j == sender:
                     continue
@@ -167,7 +208,9 @@ class FrameEngine:
         """The medium and its simulated-time schedule (bus.simclock): the plant (key -1), the
         channel (0) and every ECU (i) take part with their compute delay and trigger IDs."""
         self.mp, self.phases = mp, params.phases(self.sc, mp)
-        self.medium = CanMedium(mp, self.plan.errors(self.phases.period))
+        #: the plan's bit errors, then the attacker's (bus_off_attack)
+        self.errors = ErrorChain(self.plan.errors(self.phases.period), None)
+        self.medium = CanMedium(mp, self.errors)
         self.bench = self.codec.bench_ids
         self.clock = SimClock(self.medium, self.bench, self)
         self.pending: dict[int, list[can.Message]] = {}  # answers a node gave before its mark
@@ -230,6 +273,13 @@ class FrameEngine:
         fid = frame.arbitration_id
         if sender != PLANT and fid in self.plant_reads:
             self.stepper.handle(frame)
+        attacker = self.attacker
+        if attacker is not None and sender != ATTACKER:
+            if sender is None:  # the babbler's (dos_flood)
+                attacker.flooded(t)
+            injected = attacker.see(frame)
+            if injected:  # released at its mark (delay 0)
+                self.pending.setdefault(ATTACKER, []).extend(injected)
         state, nodes, clock, names = self.state, self.nodes, self.clock, self.medium_names
         for j in self.readers.get(fid, ()):
             if j == sender or (in_band and clock.offline(names[j])):
@@ -277,6 +327,8 @@ class FrameEngine:
         rec = self.stepper.recording(wall_time_s)
         if self.medium is not None and self.can_events:
             rec.events = [*rec.events, *self.can_events]
+        if self.attacker is not None:
+            rec.counters["attack"] = dict(self.attacker.counts)
         return RunResult.of(self.sc, rec)
 
 

@@ -28,6 +28,8 @@ import can
 import numpy as np
 
 from bus import loss
+from bus.attack import AttackSpec
+from bus.codec import Codec
 from bus.protocol import (
     FAULT_KIND_CODES,
     PHASE_END,
@@ -41,13 +43,18 @@ from bus.protocol import (
 from ecusim.scenario import (
     BabblingNode,
     BitErrors,
+    BusOffAttack,
+    DosFlood,
     EcuRestart,
+    Falsify,
     FaultConfig,
     FrameCorrupt,
     FrameDrop,
     NodeBusOff,
+    Replay,
     Scenario,
     ScenarioError,
+    Spoof,
     V2VDelay,
     check_fault,
     check_overlaps,
@@ -105,8 +112,10 @@ class FaultPlan:
         self.links = loss.platoon_links(self.followers)
         #: on the CAN medium, babbling_node and node_bus_off act in the medium, not on processes
         self.medium = sc.bus.medium
-        self.process_kinds = PROCESS_KINDS if self.medium == "ideal" or sc.timing.mode != "lockstep" else tuple(
-            k for k in PROCESS_KINDS if k not in MEDIUM_KINDS)
+        kinds = (*PROCESS_KINDS, "dos_flood")  # (dos_flood: the babbler's, only on the CAN medium)
+        self.process_kinds = kinds if self.medium == "ideal" or sc.timing.mode != "lockstep" else tuple(
+            k for k in kinds if k not in MEDIUM_KINDS)
+        self._codec: Codec | None = None  # falsify re-encodes BSMs (loaded at the first one)
         self.faults: list[Active] = []
         self._on_cache: dict[int, list[Active]] = {}  # step -> active faults, for the last few steps
         self._bursts: dict[int, tuple[loss.GilbertElliott, np.random.Generator, np.ndarray]] = {}
@@ -241,9 +250,13 @@ class FaultPlan:
         return bytes(b)
 
     def tx(self, message: str, k: int, frame: can.Message) -> can.Message | None:
-        """The frame as the sender puts it on the bus at step k: None (dropped), corrupted or unchanged."""
+        """The frame as the sender puts it on the bus at step k: None (dropped), corrupted or unchanged;
+        a falsified BSM first (an insider's frame, re-encoded with its counter and a valid CRC)."""
         if not self.faults:
             return frame
+        for on in self.on(k):
+            if isinstance(on.fault, Falsify) and on.fault.message == message:
+                frame = self.falsify(on.fault, k, frame)
         if self.dropped(message, k):
             return None
         a = self.corruption(message, k)
@@ -251,6 +264,48 @@ class FaultPlan:
             return frame
         return can.Message(arbitration_id=frame.arbitration_id, data=self.corrupt(a, k, bytes(frame.data)),
                            is_extended_id=frame.is_extended_id, timestamp=frame.timestamp)
+
+    def falsify(self, f: Falsify, k: int, frame: can.Message) -> can.Message:
+        """ECU j's own BSM of step k with the false values (issue 14: authentication cannot stop it)."""
+        codec = self._codec
+        if codec is None:
+            codec = self._codec = Codec.load(self.sc.dbc)
+        signals = {s: float(v) for s, v in codec.decode(frame).signals.items() if s not in ("CRC", "Counter")}
+        signals.update(f.values)
+        for s, off in f.offset.items():
+            signals[s] += off
+        out = codec.encode(f.message, signals, counter=k)
+        out.timestamp = frame.timestamp
+        return out
+
+    # ---- attacks -------------------------------------------------------------------------
+
+    def attack_specs(self) -> tuple[AttackSpec, ...]:
+        """The attacks of the plan as the attacker core (bus.attack) takes them."""
+        out = []
+        for a in self.faults:
+            f = a.fault
+            if isinstance(f, (Spoof, Falsify)):
+                out.append(AttackSpec(a.index, f.kind, f.message, a.k0, a.k1, tuple(f.values.items()),
+                                      tuple(f.offset.items()), sec_frame=getattr(f, "sec_frame", True)))
+            elif isinstance(f, Replay):
+                out.append(AttackSpec(a.index, f.kind, f.message, a.k0, a.k1, steps_back=f.steps_back))
+            elif isinstance(f, BusOffAttack):
+                out.append(AttackSpec(a.index, f.kind, f.message, a.k0, a.k1))
+            elif isinstance(f, DosFlood):
+                out.append(AttackSpec(a.index, f.kind, None, a.k0, a.k1))
+        return tuple(out)
+
+    def watching(self, k: int) -> bool:
+        """An attack needs the frames of step k before its window: a replay the steps_back steps
+        it re-sends, a spoof the step before (its last real value). The twin runs them on the frame
+        engine, so that its attacker sees what the hub's sees."""
+        for a in self.faults:
+            f = a.fault
+            lead = f.steps_back if isinstance(f, Replay) else 1 if isinstance(f, Spoof) else 0
+            if lead and a.k0 - lead <= k < a.k0:
+                return True
+        return False
 
     # ---- channel -------------------------------------------------------------------------
 
@@ -283,10 +338,11 @@ class FaultPlan:
 
     # ---- the CAN medium ------------------------------------------------------------------
 
-    def babbler(self, k: int) -> BabblingNode | None:
-        """The babbling node acting at step k (on the CAN medium it is a node of the medium)."""
+    def babbler(self, k: int) -> BabblingNode | DosFlood | None:
+        """The babbling node acting at step k (on the CAN medium it is a node of the medium); a
+        dos_flood is one at ID 0x000."""
         for a in self.on(k):
-            if isinstance(a.fault, BabblingNode):
+            if isinstance(a.fault, (BabblingNode, DosFlood)):
                 return a.fault
         return None
 
@@ -327,6 +383,8 @@ class FaultPlan:
             f = a.fault
             if a.k1 == k and isinstance(f, (NodeBusOff, BitErrors)):
                 out.append("*" if f.node is None else medium_node(f.node))
+            elif a.k1 == k and isinstance(f, BusOffAttack):
+                out.append(message_sender(f.message))
         return out
 
     # ---- plant sensors -------------------------------------------------------------------
@@ -348,10 +406,19 @@ class FaultPlan:
 
 
 #: fault kinds the CAN medium carries out (not the supervisor) in lockstep on ``bus.medium: can``
-MEDIUM_KINDS = ("babbling_node", "node_bus_off")
+MEDIUM_KINDS = ("babbling_node", "node_bus_off", "dos_flood")
 #: the bit an injected error hits: the first data bit (CRC for DLC 0), after arbitration and
 #: the control field (SOF 1 + ID 11 + RTR/IDE/r0 3 + DLC 4 = 19; extended 39)
 ERROR_BIT = {False: 19, True: 39}
+
+
+def message_sender(message: str) -> str:
+    """The node that sends ``message``, by the DBC's names (ECU_AccelCmd_3 -> ECU_3)."""
+    if message.startswith("PLANT_") or message == "V2V_BSM_0":
+        return "PLANT"
+    if message.startswith("V2V_Rx_"):
+        return "CHANNEL"
+    return f"ECU_{message.rsplit('_', 1)[1]}"
 
 
 def medium_node(name: str) -> str:
@@ -403,6 +470,18 @@ def describe(plan: FaultPlan) -> list[dict]:
     return [a.describe() for a in plan.faults]
 
 
+#: what summary.json counts per attack: frames injected, BSMs falsified, error frames caused
+ATTACK_COUNT = {"spoof": "injected", "replay": "injected", "dos_flood": "injected", "falsify": "falsified",
+                "bus_off_attack": "error_frames"}
+
+
+def attack_summary(plan: FaultPlan, counts: dict) -> list[dict]:
+    """summary.json's ``attack`` section: per attack its description and its count (``counts``:
+    fault index -> the attacker's count, bus.attack.Attacker.counts; keys may be strings after JSON)."""
+    return [{**a.describe(), ATTACK_COUNT[a.kind]: int(counts.get(a.index, counts.get(str(a.index), 0)))}
+            for a in plan.faults if a.kind in ATTACK_COUNT]
+
+
 def fault_events(plan: FaultPlan, k: int) -> list[dict]:
     """``fault_start`` / ``fault_end`` events of step k (the plant and the twin record them)."""
     t = round(k * plan.dt, 6)
@@ -434,5 +513,6 @@ def _message_vehicle(message: str) -> int:
     return int(m.group())
 
 
-__all__ = ["ERROR_BIT", "MEDIUM_KINDS", "Active", "FaultPlan", "MediumErrors", "describe", "fault_events",
-           "medium_node", "sim_fault_values"]
+__all__ = ["ATTACK_COUNT", "ERROR_BIT", "MEDIUM_KINDS", "Active", "FaultPlan", "MediumErrors", "attack_summary",
+           "describe", "fault_events",
+           "medium_node", "message_sender", "sim_fault_values"]

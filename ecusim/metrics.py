@@ -23,7 +23,7 @@ import numpy as np
 
 from bus.errors import OutputError, os_reason
 from bus.protocol import FAULT, MODE_NAMES, NO_STATUS, Mode
-from ecusim.faults import FaultPlan, describe
+from ecusim.faults import FaultPlan, attack_summary, describe
 from ecusim.result import RunResult
 from ecusim.scenario import dump_scenario
 
@@ -79,7 +79,11 @@ def summary(r: RunResult) -> dict:
     if r.scenario.faults or any(e["event"].startswith(("fault_", "command_", "fallback_")) for e in r.events):
         out["failsafe"] = failsafe_summary(r)
     if r.scenario.faults:
-        out["faults"] = describe(FaultPlan(r.scenario))
+        plan = FaultPlan(r.scenario)
+        out["faults"] = describe(plan)
+        attacks = attack_summary(plan, r.counters.get("attack", {}))
+        if attacks:
+            out["attack"] = attacks
     return out
 
 

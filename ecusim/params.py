@@ -16,10 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from bus import loss
+from bus.attack import AttackConfig
 from bus.codec import Codec
 from bus.dbcgen import build_database
 from bus.errors import DbcError
 from bus.factory import BusSpec
+from bus.hub import DEFAULT_CHANNEL
 from bus.hub_medium import MediumConfig
 from bus.medium import MediumParams
 from bus.protocol import BITRATE
@@ -173,6 +175,18 @@ def hub_medium(sc: Scenario, codec: Codec, plan: FaultPlan) -> MediumConfig | No
     babble, recover = plan.medium_timeline(period, mp.recovery)
     return MediumConfig(params=mp, lockstep=True, bench_ids=codec.bench_ids, errors=plan.errors(period),
                         babble=tuple(babble), recover=tuple(recover), period=period)
+
+
+def hub_attack(sc: Scenario, codec: Codec, plan: FaultPlan) -> AttackConfig | None:
+    """What the hub's attacker node needs (bus.attack; None: the plan has no attack). Falsify
+    acts in its sender; the attacker only counts it. A fault injected while paused is not in it."""
+    specs = plan.attack_specs()
+    if not specs:
+        return None
+    mp = medium(sc, codec)
+    period = phases(sc, mp).period if mp is not None and sc.timing.mode == "lockstep" else None
+    return AttackConfig(codec=codec, specs=specs, seed=sc.seed, channel=sc.bus.channel or DEFAULT_CHANNEL,
+                        period=period)
 
 
 def node_medium(sc: Scenario, codec: Codec, name: str) -> tuple[str, int, int | None] | None:

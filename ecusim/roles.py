@@ -18,6 +18,7 @@ from typing import Any
 
 import can
 
+from bus.attack import AttackConfig
 from bus.channel import ChannelCore
 from bus.codec import Codec
 from bus.errors import BusLost, CodecError, HubError, OutputError
@@ -115,9 +116,11 @@ def run_babbler(spec: BusSpec, frame_id: int, rate_hz: float, report: Report = p
         bus.shutdown()
 
 
-def run_hub(host: str, port: int, report: Report = print_report, medium: MediumConfig | None = None) -> int:
+def run_hub(host: str, port: int, report: Report = print_report, medium: MediumConfig | None = None,
+            attack: AttackConfig | None = None) -> int:
     """The hub (bus.hub.Hub) as a supervised node: reports ``ready`` with its port, serves until
-    SIGTERM, then reports its statistics. ``medium``: the CAN medium of its channels."""
+    SIGTERM, then reports its statistics. ``medium``: the CAN medium of its channels; ``attack``:
+    the attacker node of an attack run (bus.attack), whose counts it reports too."""
 
     if medium is not None and not medium.lockstep:
         realtime_priority("hub")
@@ -132,7 +135,7 @@ def run_hub(host: str, port: int, report: Report = print_report, medium: MediumC
             report("client", channel=channel, peer=list(peer), local=list(local))
 
     async def serve_hub() -> None:
-        hub = Hub(host, port, medium=medium, on_open=on_open)
+        hub = Hub(host, port, medium=medium, on_open=on_open, attack=attack)
         try:
             await hub.start()
         except HubError as exc:
@@ -146,7 +149,7 @@ def run_hub(host: str, port: int, report: Report = print_report, medium: MediumC
         finally:
             await hub.stop()
             report("exit", node="hub", reason="stopped", stats=hub.stats().to_dict(), can_events=hub.can_events(),
-                   lateness_ms=hub.medium_lateness_ms())
+                   lateness_ms=hub.medium_lateness_ms(), attack=hub.attack_counts())
 
     asyncio.run(serve_hub())
     return EXIT_OK

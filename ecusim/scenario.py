@@ -17,6 +17,7 @@ working directory.  Whatever the input, the loader returns a :class:`Scenario` o
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Iterable
 from itertools import pairwise
@@ -35,9 +36,11 @@ from pydantic import (
     model_validator,
 )
 
+from bus.attack import FORGEABLE, base_name
+from bus.dbcgen import build_database
 from bus.errors import ConfigError
 from bus.files import read_bounded_text
-from bus.protocol import FAULT_KINDS, FRAME_FAULT_MESSAGES, MAX_FOLLOWERS
+from bus.protocol import BENCH_IDS, FAULT_KINDS, FRAME_FAULT_MESSAGES, ID_DOS_FLOOD, MAX_FOLLOWERS
 from ecusim import controllers
 
 #: at most one error line this long (a 100k-character key or value is cut, control characters escaped)
@@ -561,9 +564,85 @@ class RadarNoise(_Fault):
     sigma_rate: Annotated[float, _fin(0, MAX_SIGMA_RATE_MPS)] = 0.1
 
 
+#: signal -> physical value of a forged frame (at most 8: a classic frame has at most 64 bits)
+SignalValues = Annotated[dict[Annotated[str, Field(max_length=64)], Annotated[float, _fin()]], Field(max_length=8)]
+#: steps a replay reaches back at most (the attacker keeps a frame per step)
+MAX_STEPS_BACK = 10_000
+
+
+def _values_or_offset(values: dict[str, float], offset: dict[str, float]) -> None:
+    if not values and not offset:
+        raise ValueError("give values or offset (signal: value) to forge")
+    both = sorted(set(values) & set(offset))
+    if both:
+        raise ValueError(f"{one_line(both[0], 64)}: in both values and offset")
+
+
+class Spoof(_Fault):
+    """Attack (issue 14): an attacker node forges ``message`` with the given ``values`` or the last
+    real values plus ``offset``, with a valid E2E header (bus.attack: when, and which counter);
+    ``sec_frame: false``: no forged SEC frame after it when the DBC authenticates the message."""
+
+    kind: Literal["spoof"]
+    message: Annotated[str, Field(max_length=64)]
+    values: SignalValues = Field(default_factory=dict)
+    offset: SignalValues = Field(default_factory=dict)
+    sec_frame: bool = True
+
+    @model_validator(mode="after")
+    def _some(self) -> Self:
+        _values_or_offset(self.values, self.offset)
+        return self
+
+
+class Replay(_Fault):
+    """Attack: the attacker records every real frame of ``message`` (and its SEC frame) and sends
+    it again ``steps_back`` steps later (16: the 4-bit alive counter matches again)."""
+
+    kind: Literal["replay"]
+    message: Annotated[str, Field(max_length=64)]
+    steps_back: Annotated[int, Field(ge=1, le=MAX_STEPS_BACK)] = 16
+
+
+class Falsify(_Fault):
+    """Attack by an insider: ECU j (the plant for j = 0) sends its own ``V2V_BSM_j`` with false
+    ``values`` or ``offset`` (Accel, Position), re-encoded with its real counter and a valid CRC."""
+
+    kind: Literal["falsify"]
+    message: Annotated[str, Field(max_length=64)]
+    values: SignalValues = Field(default_factory=dict)
+    offset: SignalValues = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _some(self) -> Self:
+        _values_or_offset(self.values, self.offset)
+        return self
+
+
+class DosFlood(_Fault):
+    """Attack: a flood at ID 0x000, the highest priority (the CAN medium: a babbling node that
+    always has a frame pending in lockstep, the babbler process at twice the bus's capacity in real
+    time)."""
+
+    kind: Literal["dos_flood"]
+    frame_id: ClassVar[int] = ID_DOS_FLOOD
+    rate_hz: ClassVar[float | None] = None
+    _needs_duration: ClassVar[bool | None] = True
+
+
+class BusOffAttack(_Fault):
+    """Attack (Cho and Shin, CCS 2016): every transmission attempt of ``message`` is destroyed on
+    the CAN medium until its sender is bus-off (32 errors), and again after each recovery."""
+
+    kind: Literal["bus_off_attack"]
+    message: Annotated[str, Field(max_length=64)]
+    _needs_duration: ClassVar[bool | None] = True
+
+
 FaultConfig = Annotated[
     LinkDown | V2VBlackout | BurstLoss | V2VDelay | EcuCrash | EcuHang | EcuRestart | FrameCorrupt | FrameDrop
-    | BabblingNode | NodeBusOff | BitErrors | RadarDropout | RadarNoise,
+    | BabblingNode | NodeBusOff | BitErrors | RadarDropout | RadarNoise | Spoof | Replay | Falsify | DosFlood
+    | BusOffAttack,
     Field(discriminator="kind"),
 ]
 
@@ -753,12 +832,65 @@ def check_fault(f: FaultConfig, followers: int, timing: str, where: str = "fault
     if f.kind == "babbling_node" and medium == "can" and timing == "lockstep" and f.rate_hz is not None:
         raise ValueError(f"{where}.rate_hz: in lockstep on the CAN medium a babbling node always has a frame "
                          f"pending (full rate); leave rate_hz out")
+    if isinstance(f, (Spoof, Replay, Falsify, BusOffAttack, DosFlood)):
+        _check_attack(f, n, timing, where, medium)
     if f.kind == "bit_errors":
         if medium != "can":
             raise ValueError(f"{where}: bit_errors needs bus.medium: can (the ideal medium has no bits to hit)")
         m = re.fullmatch(r"ecu([1-9]\d*)", f.node or "")
         if f.node is not None and f.node not in ("plant", "channel") and (m is None or not 1 <= int(m.group(1)) <= n):
             raise ValueError(f"{where}.node: {f.node!r} is not plant, channel or ecu1..ecu{n}")
+
+
+@functools.lru_cache(maxsize=4)
+def _protocol(followers: int) -> dict[str, tuple[int, str, dict[str, tuple[float | None, float | None]]]]:
+    """The platoon protocol's messages (bus.dbcgen, as load_codec checks the DBC against it):
+    name -> (ID, sender, signal -> (minimum, maximum))."""
+    return {m.name: (m.frame_id, m.senders[0] if m.senders else "",
+                     {sig.name: (sig.minimum, sig.maximum) for sig in m.signals})
+            for m in build_database(followers).messages}
+
+
+def _check_attack(f: Spoof | Replay | Falsify | BusOffAttack | DosFlood, n: int, timing: str, where: str,
+                  medium: str) -> None:
+    """An attack names a message of the protocol, forges its signals within their DBC ranges and
+    has the medium it needs (issue 14)."""
+    if isinstance(f, DosFlood):
+        if medium != "can":
+            raise ValueError(f"{where}: dos_flood needs bus.medium: can (the ideal medium has no bandwidth to exhaust)")
+        return
+    if isinstance(f, BusOffAttack):
+        if medium != "can":
+            raise ValueError(f"{where}: bus_off_attack needs bus.medium: can (the ideal medium has no error counters)")
+        if timing != "lockstep":
+            raise ValueError(f"{where}: bus_off_attack needs timing.mode lockstep (the real-time hub does not know "
+                             f"the plant's steps)")
+    protocol = _protocol(n)
+    msg = protocol.get(f.message)
+    if msg is None or msg[0] in BENCH_IDS:
+        raise ValueError(f"{where}.message: {one_line(f.message, 64)!r} is not a message of the platoon "
+                         f"(followers: {n})")
+    if isinstance(f, (Spoof, Replay)) and base_name(f.message) not in FORGEABLE:
+        raise ValueError(f"{where}.message: {f.message} cannot be {f.kind}ed; an attacker forges "
+                         f"{', '.join(b + '_*' for b in FORGEABLE)}")
+    if isinstance(f, Falsify) and base_name(f.message) != "V2V_BSM":
+        raise ValueError(f"{where}.message: {f.message} is not a BSM: falsify acts on V2V_BSM_<j> (j = 0..{n})")
+    if isinstance(f, (Spoof, Falsify)):
+        signals = msg[2]
+        for key, given in (("values", f.values), ("offset", f.offset)):
+            for sig, value in given.items():
+                rng = signals.get(sig)
+                if rng is None or sig in ("CRC", "Counter"):
+                    raise ValueError(f"{where}.{key}: {one_line(sig, 64)!r} is not a signal of {f.message} "
+                                     f"(the E2E header is written by the codec)")
+                lo, hi = rng
+                lo_, hi_ = -float("inf") if lo is None else lo, float("inf") if hi is None else hi
+                if key == "values" and not lo_ <= value <= hi_:
+                    raise ValueError(f"{where}.values.{sig}: {value:g} is outside the signal's range "
+                                     f"{lo_:g} .. {hi_:g}")
+                if key == "offset" and abs(value) > hi_ - lo_:
+                    raise ValueError(f"{where}.offset.{sig}: {value:g} is larger than the signal's range "
+                                     f"{lo_:g} .. {hi_:g}")
 
 
 def external_target(f: FaultConfig) -> str | None:
@@ -770,7 +902,7 @@ def external_target(f: FaultConfig) -> str | None:
         return None if target == "babbler" else target
     if f.kind in ("link_down", "v2v_blackout", "burst_loss", "v2v_delay"):
         return "channel"
-    if f.kind in ("frame_corrupt", "frame_drop"):  # the sender carries them out (docs/faults.md)
+    if f.kind in ("frame_corrupt", "frame_drop", "falsify"):  # the sender carries them out (docs/faults.md)
         base, _, i = f.message.rpartition("_")
         if base.startswith("PLANT_") or base == "V2V_BSM" and i == "0":
             return None  # the plant's sensor frames and the leader's BSM
@@ -810,7 +942,7 @@ def _process_target(f: FaultConfig) -> str | None:
         return f"ecu{f.vehicle}"
     if f.kind == "node_bus_off":
         return f.node
-    if f.kind == "babbling_node":
+    if f.kind in ("babbling_node", "dos_flood"):
         return "babbler"
     return None
 

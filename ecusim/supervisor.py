@@ -40,11 +40,12 @@ from bus.factory import BusSpec, open_bus
 from bus.hub import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, check_host
 from bus.stats import frame_bits
 from ecusim import external, params, roles
-from ecusim.faults import MEDIUM_KINDS, FaultPlan, describe
+from ecusim.faults import MEDIUM_KINDS, FaultPlan, attack_summary, describe
 from ecusim.metrics import append_lines, make_folder, write_summary
 from ecusim.proc import Stop, die_with_parent, set_process_name, stop_on_signals
 from ecusim.scenario import (
     BabblingNode,
+    DosFlood,
     EcuCrash,
     EcuHang,
     EcuRestart,
@@ -58,6 +59,8 @@ from ecusim.shell import EXIT_ERROR, Control
 log = logging.getLogger(__name__)
 
 _CTX = mp.get_context("fork")
+#: attacks the hub's attacker node (or its CAN medium) carries out: configured at the start
+HUB_ATTACKS = ("spoof", "replay", "dos_flood", "bus_off_attack")
 
 
 def _child(name: str, target: Callable[..., int], conn: Connection) -> None:
@@ -260,7 +263,8 @@ class Supervisor:
         host = spec.options.get("host", DEFAULT_HOST)
         check_host(host, allow_remote=False)
         hub = self._spawn("hub", roles.run_hub, host, int(spec.options.get("port", DEFAULT_PORT)),
-                          medium=params.hub_medium(self.sc, self.codec, self.plan))
+                          medium=params.hub_medium(self.sc, self.codec, self.plan),
+                          attack=params.hub_attack(self.sc, self.codec, self.plan))
         self._wait_ready(["hub"])
         self.bus_cfg = params.bus_spec(self.sc, port=hub.last["port"])
         self.events.append({"t_wall": self._wall(), "event": "bus_start", "port": hub.last["port"],
@@ -486,6 +490,9 @@ class Supervisor:
         if self.sc.bus.medium == "can" and kind in ("bit_errors", *MEDIUM_KINDS):
             raise ScenarioError(f"inject: {kind} acts in the hub's CAN medium, which was set up when the run "
                                 f"started: put it in the scenario's faults (the twin takes it injected)")
+        if kind in HUB_ATTACKS:
+            raise ScenarioError(f"inject: {kind} is carried out by the hub's attacker node, which was set up when "
+                                f"the run started: put it in the scenario's faults (the twin takes it injected)")
         a = self.plan.add(fault, now=k)
         data = a.fault.model_dump(mode="json", exclude_none=True)
         self.injected.append((data, k))
@@ -574,7 +581,7 @@ class Supervisor:
                     node.tell({"op": "bus_on"})
                     self._wait_ready([node.name])
                 self.events.append({**ev, "event": f"bus_{'off' if phase == 'start' else 'on'}", "node": node.name})
-            elif isinstance(f, BabblingNode):
+            elif isinstance(f, (BabblingNode, DosFlood)):  # dos_flood: a babbler at 0x000 (real time, CAN medium)
                 if phase == "start":
                     # full rate: as many frames as the bus carries; on the CAN medium twice that, so
                     # that its controller always has one pending (a babbling idiot), the rest lost
@@ -645,6 +652,10 @@ class Supervisor:
         summary["refused_frames"] = refused
         if self.plan:
             summary["faults"] = describe(self.plan)
+            counts = dict(hub.last.get("attack") or {}) if hub is not None else {}  # the hub's attacker's
+            attacks = attack_summary(self.plan, counts)
+            if attacks:
+                summary["attack"] = attacks
         if self.sc.external.nodes:  # the devices under test: the plant's count of late steps, and who connected
             ext = summary.setdefault("external", {"nodes": list(self.sc.external.nodes)})
             ext["device_under_test"] = True

@@ -65,7 +65,7 @@ class Twin(FrameEngine):
 
     def _fault_free(self, k: int) -> bool:
         plan = self.plan
-        if plan and (plan.on(k) or (k > 0 and plan.on(k - 1))):
+        if plan and (plan.on(k) or (k > 0 and plan.on(k - 1)) or plan.watching(k)):
             return False
         return self.medium is None or (self.fits and self._medium_quiet())
 

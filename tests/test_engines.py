@@ -50,7 +50,8 @@ def test_frame_engine_equals_twin(scenario, update):
 
 
 # Every fault kind the in-process engines carry out (v2v_delay needs a wall clock, babbling_node
-# a bus), at step 50 for 20 steps unless permanent, on 6 followers with the distance loss model.
+# a bus; the CAN medium's kinds, dos_flood and bus_off_attack among them, are in test_medium_lockstep.py
+# and test_attack_up.py), at step 50 for 20 steps unless permanent, on 6 followers with the distance loss model.
 FAULTS = [
     {"kind": "link_down", "src": 2, "dst": 3},
     {"kind": "v2v_blackout"},
@@ -69,6 +70,10 @@ FAULTS = [
     {"kind": "node_bus_off", "node": "channel"},
     {"kind": "radar_dropout", "vehicle": 2},
     {"kind": "radar_noise", "vehicle": 5},
+    {"kind": "spoof", "message": "ECU_AccelCmd_3", "offset": {"AccelCmd": 1.5}},  # attacks (issue 14)
+    {"kind": "spoof", "message": "V2V_Rx_2_3", "values": {"Accel": -2.0}},
+    {"kind": "replay", "message": "ECU_AccelCmd_4", "steps_back": 16},
+    {"kind": "falsify", "message": "V2V_BSM_2", "offset": {"Position": 5.0}},
 ]
 
 
@@ -123,8 +128,10 @@ def test_every_fault_kind_is_in_the_schema_the_protocol_and_this_suite():
     schema = {cls.model_fields["kind"].annotation.__args__[0] for cls in get_args(union)}
     assert schema == set(FAULT_KINDS)
     # every kind the in-process engines carry out is compared above (the other two need a bus or a
-    # clock; bit_errors, and babbling_node in lockstep, need the CAN medium: test_medium_lockstep.py)
-    assert {f["kind"] for f in FAULTS} == set(FAULT_KINDS) - {"v2v_delay", "babbling_node", "bit_errors"}
+    # clock; bit_errors, dos_flood, bus_off_attack, and babbling_node in lockstep, need the CAN
+    # medium: test_medium_lockstep.py)
+    assert {f["kind"] for f in FAULTS} == set(FAULT_KINDS) - {"v2v_delay", "babbling_node", "bit_errors",
+                                                              "dos_flood", "bus_off_attack"}
 
 
 def _random_faults(rng: np.random.Generator) -> list[dict]:

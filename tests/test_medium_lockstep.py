@@ -65,6 +65,8 @@ MEDIUM_FAULTS = [f for f in FAULTS if f["kind"] != "node_bus_off"] + [
     {"kind": "bit_errors", "node": "ecu2", "rate": 0.5},
     {"kind": "bit_errors", "frame_id": 0x403, "count": 40},
     {"kind": "bit_errors", "node": "plant", "count": 3},
+    {"kind": "dos_flood"},  # attacks (issue 14)
+    {"kind": "bus_off_attack", "message": "ECU_AccelCmd_3"},
 ]
 
 
