@@ -115,6 +115,10 @@ class Codec:
         #: the test bench's frames (DBC attribute BenchFrame = 1): out of band of the CAN medium
         self.bench_ids: frozenset[int] = frozenset(
             m.frame_id for m in db.messages if not m.is_extended_frame and _attribute(m, "BenchFrame") == 1)
+        #: SecOC cryptographic PDUs (DBC attribute SecOCAuthentic): frame ID -> the authentic PDU's name
+        self.secoc_authentic: dict[int, str] = {
+            m.frame_id: str(_attribute(m, "SecOCAuthentic")) for m in db.messages
+            if not m.is_extended_frame and _attribute(m, "SecOCAuthentic")}
 
     @classmethod
     def load(cls, path: str | Path) -> Codec:

@@ -14,6 +14,7 @@ REFUSED_VALUE = "value"  # a signal holds a value its code table does not have
 REFUSED_STEP = "step"  # a SIM_Sync that is not the step clock's next tick
 REFUSED_END = "end"  # an end-of-run SIM_Sync before the run's last step
 REFUSED_DUPLICATE = "duplicate"  # a second sensor frame in one step: the earlier one is dropped
+REFUSED_MAC = "mac"  # a protected frame no authenticator verified (bus.secoc: forged, replayed or corrupted)
 
 
 class FrameCore:

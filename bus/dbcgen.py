@@ -13,6 +13,11 @@ protected message carries the custom attributes ``E2EProfile`` = "P02" and
 ``E2EDataID`` (8-bit data ID): ECU_AccelCmd_i -> i, V2V_BSM_j -> 0x80 + j,
 V2V_Rx_src_dst -> the data ID of V2V_BSM_src (the channel forwards the BSM
 payload unchanged, so the CRC is end-to-end from sender ECU to receiver ECU).
+
+SecOC (:mod:`bus.secoc`, used when a scenario's ``security`` is enabled): each protected message
+has a cryptographic PDU, ``SEC_AccelCmd_i``, ``SEC_BSM_j``, ``SEC_Rx_src_dst`` (message link,
+freshness value, truncated MAC), named by the protected message's attribute ``SecOCProtected``;
+the cryptographic PDU's attribute ``SecOCAuthentic`` names the authentic PDU it authenticates.
 """
 
 from __future__ import annotations
@@ -44,6 +49,8 @@ from bus.protocol import (
     ID_CMD_MONITOR,
     ID_EGO,
     ID_RADAR,
+    ID_SEC_ACCEL_CMD,
+    ID_SEC_BSM,
     ID_SIM_FAULT,
     ID_SIM_SYNC,
     ID_STATUS,
@@ -52,8 +59,12 @@ from bus.protocol import (
     MODE_CHOICES,
     MONITOR_CHOICES,
     PHASE_CHOICES,
+    SECOC_FV_BITS,
+    SECOC_MAC_BYTES,
+    SECOC_PDU_LENGTH,
     STEP_BITS,
     STEP_LOW_BITS,
+    sec_rx_id,
     v2v_rx_id,
 )
 
@@ -83,6 +94,10 @@ DEF_E2E_DATA_ID = DbcAttributeDefinition(
 #: 1 = a test-bench frame (bus.protocol.BENCH_IDS): carried out of band of the CAN medium
 DEF_BENCH = DbcAttributeDefinition(
     "BenchFrame", default_value=0, kind="BO_", type_name="INT", minimum=0, maximum=1)
+#: SecOC's secured I-PDU collection: on a cryptographic PDU the authentic PDU it authenticates,
+#: on a protected message the cryptographic PDU that carries its authenticator
+DEF_SECOC_AUTHENTIC = DbcAttributeDefinition("SecOCAuthentic", default_value="", kind="BO_", type_name="STRING")
+DEF_SECOC_PROTECTED = DbcAttributeDefinition("SecOCProtected", default_value="", kind="BO_", type_name="STRING")
 
 
 def ecu(i: int) -> str:
@@ -126,8 +141,28 @@ def _v2v_signals(receivers: Sequence[str]) -> list[Signal]:
     ]
 
 
+def _sec_signals(receivers: Sequence[str]) -> list[Signal]:
+    """The cryptographic PDU (bus.secoc): link, truncated freshness value, truncated MAC."""
+    return [
+        _sig("MessageLink", 0, 8, receivers=receivers, comment="Byte 0 (E2E CRC) of the authentic PDU"),
+        _sig("FreshnessValue", 8, SECOC_FV_BITS, receivers=receivers,
+             comment="Low 16 bits of the freshness value (the step k)"),
+        _sig("Authenticator", 24, 8 * SECOC_MAC_BYTES, receivers=receivers,
+             comment="AES-128-CMAC over DataID, authentic PDU and full freshness value, its 40 leading bits "
+                     "(bytes 3-7 in MAC order)"),
+    ]
+
+
+def _sec_message(frame_id: int, name: str, sender: str, receivers: Sequence[str], authentic: str,
+                 send_type: str = "Cyclic") -> Message:
+    return _message(frame_id, name, SECOC_PDU_LENGTH, sender, _sec_signals(receivers),
+                    f"SecOC cryptographic PDU of {authentic}, sent right after it", send_type=send_type,
+                    secoc_authentic=authentic)
+
+
 def _message(frame_id: int, name: str, length: int, sender: str, signals: list[Signal],
-             comment: str, *, send_type: str = "Cyclic", e2e_data_id: int | None = None) -> Message:
+             comment: str, *, send_type: str = "Cyclic", e2e_data_id: int | None = None,
+             secoc_authentic: str | None = None, secoc_protected: str | None = None) -> Message:
     attributes: OrderedDict = OrderedDict()
     attributes["GenMsgCycleTime"] = DbcAttribute(CYCLE_TIME_MS, DEF_CYCLE)
     attributes["GenMsgSendType"] = DbcAttribute(SEND_TYPES.index(send_type), DEF_SEND_TYPE)
@@ -136,6 +171,10 @@ def _message(frame_id: int, name: str, length: int, sender: str, signals: list[S
         attributes["E2EDataID"] = DbcAttribute(e2e_data_id, DEF_E2E_DATA_ID)
     if frame_id in BENCH_IDS:
         attributes["BenchFrame"] = DbcAttribute(1, DEF_BENCH)
+    if secoc_authentic is not None:
+        attributes["SecOCAuthentic"] = DbcAttribute(secoc_authentic, DEF_SECOC_AUTHENTIC)
+    if secoc_protected is not None:
+        attributes["SecOCProtected"] = DbcAttribute(secoc_protected, DEF_SECOC_PROTECTED)
     return Message(
         frame_id=frame_id, name=name, length=length, signals=signals, comment=comment,
         senders=[sender], send_type=send_type, cycle_time=CYCLE_TIME_MS,
@@ -175,7 +214,10 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
             ID_ACCEL_CMD + i, f"ECU_AccelCmd_{i}", 4, ecu(i), _e2e_header(["PLANT"]) + [
                 _sig("AccelCmd", 16, 16, signed=True, scale=0.001, unit="m/s^2", receivers=["PLANT"],
                      comment="Acceleration command u_i(k)"),
-            ], f"Acceleration command of follower {i}", e2e_data_id=i))
+            ], f"Acceleration command of follower {i}", e2e_data_id=i, secoc_protected=f"SEC_AccelCmd_{i}"))
+    for i in range(1, n + 1):
+        messages.append(_sec_message(ID_SEC_ACCEL_CMD + i, f"SEC_AccelCmd_{i}", ecu(i), ["PLANT"],
+                                     f"ECU_AccelCmd_{i}"))
     for i in range(1, n + 1):
         messages.append(_message(ID_RADAR + i, f"PLANT_Radar_{i}", 5, "PLANT", [
             _sig("Range", 0, 16, scale=0.01, unit="m", receivers=[ecu(i)],
@@ -195,7 +237,10 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
         messages.append(_message(
             ID_V2V_BSM + j, f"V2V_BSM_{j}", 8, sender, _v2v_signals(["CHANNEL"]),
             f"Basic safety message of vehicle {j}" + (" (leader, sent by the plant)" if j == 0 else ""),
-            e2e_data_id=E2E_ID_V2V_BASE + j))
+            e2e_data_id=E2E_ID_V2V_BASE + j, secoc_protected=f"SEC_BSM_{j}"))
+    for j in range(0, n + 1):
+        messages.append(_sec_message(ID_SEC_BSM + j, f"SEC_BSM_{j}", "PLANT" if j == 0 else ecu(j), ["CHANNEL"],
+                                     f"V2V_BSM_{j}"))
     for dst in range(1, n + 1):
         for src in (dst - 1, dst - 2):
             if src < 0:
@@ -203,7 +248,12 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
             messages.append(_message(
                 v2v_rx_id(src, dst), f"V2V_Rx_{src}_{dst}", 8, "CHANNEL", _v2v_signals([ecu(dst)]),
                 f"V2V_BSM_{src} delivered to vehicle {dst}; payload forwarded unchanged",
-                send_type="CyclicIfActive", e2e_data_id=E2E_ID_V2V_BASE + src))
+                send_type="CyclicIfActive", e2e_data_id=E2E_ID_V2V_BASE + src, secoc_protected=f"SEC_Rx_{src}_{dst}"))
+    for dst in range(1, n + 1):
+        for src in (dst - 1, dst - 2):
+            if src >= 0:
+                messages.append(_sec_message(sec_rx_id(src, dst), f"SEC_Rx_{src}_{dst}", "CHANNEL", [ecu(dst)],
+                                             f"V2V_Rx_{src}_{dst}", send_type="CyclicIfActive"))
     for i in range(1, n + 1):
         messages.append(_message(ID_STATUS + i, f"ECU_Status_{i}", 8, ecu(i), [
             _sig("Mode", 0, 3, receivers=["PLANT"], choices=MODE_CHOICES, comment="Active controller"),
@@ -238,7 +288,7 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
     ]
     definitions: OrderedDict = OrderedDict(
         (d.name, d) for d in (DEF_DBNAME, DEF_BUSTYPE, DEF_CYCLE, DEF_SEND_TYPE, DEF_E2E_PROFILE, DEF_E2E_DATA_ID,
-                                                DEF_BENCH))
+                              DEF_BENCH, DEF_SECOC_AUTHENTIC, DEF_SECOC_PROTECTED))
     db_attributes: OrderedDict = OrderedDict([
         ("DBName", DbcAttribute("platoon", DEF_DBNAME)),
         ("BusType", DbcAttribute("CAN", DEF_BUSTYPE)),

@@ -7,8 +7,10 @@ ID plan (lower ID = higher priority on CAN arbitration)::
 
     0x010 SIM_Sync, 0x011 CHAN_Done, 0x012 SIM_Fault   sync, fault announcements
     0x100+i ECU_AccelCmd_i                   commands
+    0x140+i SEC_AccelCmd_i                   its SecOC cryptographic PDU (bus.secoc)
     0x200+i PLANT_Radar_i, 0x280+i PLANT_Ego_i   sensors
     0x400+j V2V_BSM_j, 0x480+2*dst+(dst-src-1) V2V_Rx_src_dst   V2V
+    0x440+j SEC_BSM_j, 0x500+2*dst+(dst-src-1) SEC_Rx_src_dst   their cryptographic PDUs
     0x600+i ECU_Status_i, 0x640 PLANT_CmdMonitor   status
 """
 
@@ -16,7 +18,8 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-#: followers the 11-bit ID plan can address (0x100 + i < 0x140, 0x480 + 2 * 63 + 1 < 0x500)
+#: followers the 11-bit ID plan can address (0x100 + i < 0x140, 0x480 + 2 * 63 + 1 < 0x500; the SecOC
+#: PDUs: 0x140 + i < 0x200, 0x440 + j < 0x480, 0x500 + 2 * 63 + 1 < 0x600)
 MAX_FOLLOWERS = 63
 CYCLE_TIME_MS = 100
 BITRATE = 500_000  # the DBC bus's nominal bitrate
@@ -32,6 +35,10 @@ ID_EGO = 0x280
 ID_V2V_BSM = 0x400
 ID_V2V_RX = 0x480
 ID_STATUS = 0x600
+#: SecOC cryptographic PDUs (bus.secoc), each sent right after the authentic PDU it authenticates
+ID_SEC_ACCEL_CMD = 0x140
+ID_SEC_BSM = 0x440
+ID_SEC_RX = 0x500
 ID_CMD_MONITOR = 0x640
 #: the test bench's own frames (the step clock, the channel's done, fault announcements): out of
 #: band of the CAN medium (DBC attribute ``BenchFrame`` = 1), never vehicle traffic
@@ -41,6 +48,11 @@ BENCH_IDS = frozenset({ID_SIM_SYNC, ID_CHAN_DONE, ID_SIM_FAULT})
 def v2v_rx_id(src: int, dst: int) -> int:
     """Frame ID of the channel's forward of V2V_BSM_src to ECU_dst (src = dst-1 or dst-2)."""
     return ID_V2V_RX + 2 * dst + (dst - src - 1)
+
+
+def sec_rx_id(src: int, dst: int) -> int:
+    """Frame ID of the channel's forward of SEC_BSM_src to ECU_dst, right after V2V_Rx_src_dst."""
+    return ID_SEC_RX + 2 * dst + (dst - src - 1)
 
 
 # ---- counters and the step clock -----------------------------------------------------------
@@ -68,6 +80,12 @@ def counter_lag(counter: int, k: int) -> int:
 
 E2E_PROFILE = "P02"  # AUTOSAR E2E profile 2 (DBC attribute E2EProfile)
 E2E_ID_V2V_BASE = 0x80  # E2EDataID of V2V_BSM_j is 0x80 + j; of ECU_AccelCmd_i, i
+
+# ---- authentication (bus.secoc: SecOC cryptographic PDUs) ------------------------------------
+
+SECOC_PDU_LENGTH = 8  # message link (1 byte), truncated freshness value (2), truncated MAC (5)
+SECOC_FV_BITS = 16  # freshness value bits carried (SecOCFreshnessValueTruncLength)
+SECOC_MAC_BYTES = 5  # MAC bytes carried, its leading 40 bits (SecOCAuthInfoTruncLength)
 
 
 # ---- code tables ---------------------------------------------------------------------------

@@ -390,14 +390,29 @@ def _database(db: Any) -> Any:
     return db
 
 
+def secoc_base(msg: Any) -> str | None:
+    """The protected message a SecOC cryptographic PDU authenticates, by base name (``ECU_AccelCmd``,
+    ``V2V_BSM`` also for the forwards' ``SEC_Rx``), from its DBC attribute ``SecOCAuthentic``; None
+    for any other message."""
+    dbc = getattr(msg, "dbc", None)
+    attr = None if dbc is None else dbc.attributes.get("SecOCAuthentic")
+    if attr is None or not attr.value:
+        return None
+    base = re.sub(r"(_\d+)+$", "", str(attr.value))
+    return "V2V_BSM" if base == "V2V_Rx" else base
+
+
 def messages_from_dbc(db_or_codec: Any, followers: int | None = None, *, include_bench: bool = False,
-                      deadline_factor: Number = 1, jitter_s: Number = 0) -> list[CanMessage]:
+                      deadline_factor: Number = 1, jitter_s: Number = 0,
+                      secoc: Iterable[str] = ()) -> list[CanMessage]:
     """The message set of a cantools Database (or a :class:`bus.codec.Codec`).
 
     Every message with its DLC and, as its period, its ``GenMsgCycleTime`` attribute (ms; the
     step protocol's 100 ms; for a spontaneous message read as its minimum inter-arrival time);
     deadline = ``deadline_factor`` x period, jitter ``jitter_s``.  The bench's SIM_Sync,
-    CHAN_Done and SIM_Fault (:data:`BENCH_MESSAGES`) are left out unless ``include_bench``.
+    CHAN_Done and SIM_Fault (:data:`BENCH_MESSAGES`) are left out unless ``include_bench``; the
+    SecOC cryptographic PDUs (sent only with authentication on) unless ``secoc`` names the message
+    they protect (``ECU_AccelCmd``, ``V2V_BSM``).
     ``followers`` = N keeps the messages of vehicles 0..N only (a name ending in ``_i``, i <= N;
     ``V2V_Rx_s_d`` with d <= N) and the messages of no vehicle.  RtaError if the DBC has fewer
     followers, or a message left in has no cycle time.
@@ -415,9 +430,13 @@ def messages_from_dbc(db_or_codec: Any, followers: int | None = None, *, include
         raise RtaError(f"deadline factor must be positive, got {deadline_factor!r}")
     out: list[CanMessage] = []
     no_cycle: list[str] = []
+    protected = set(secoc)
     for msg in db.messages:
         ext = bool(msg.is_extended_frame)
         if not include_bench and is_bench(msg.frame_id, ext, msg.name):
+            continue
+        base = secoc_base(msg)
+        if base is not None and base not in protected:
             continue
         vehicle = vehicle_of(msg.name)
         if followers is not None and vehicle is not None and vehicle > followers:

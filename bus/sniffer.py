@@ -35,7 +35,12 @@ if any ``--message``/``--vehicle`` is given, is one of the selected messages):
 (``Mode: CACC1``), and for E2E protected frames ``E2E ok`` / ``E2E FAIL``
 (AUTOSAR profile 2 CRC, checked by bus/codec.py; the CRC signal itself is
 left out).  ``--decode`` is refused with ``-L``, whose lines must stay
-machine-readable.
+machine-readable.  With ``--keys FILE`` (a YAML or JSON mapping sender -> 32 hex digits, as a
+scenario's ``security.key_file``) a SecOC cryptographic PDU (``SEC_*``, bus/secoc.py) is followed
+by ``MAC ok`` when it verifies one of the last authentic PDUs seen of the message it names (same
+message link, the sender's key, the freshness value reconstructed from the last ``SIM_Sync``), else
+``MAC FAIL``; without a key for its sender (or, failing, before any ``SIM_Sync``), ``MAC ?``.  (A
+verdict on the MAC only: replay and window are the receiver's checks.)
 
 stdout carries only frame lines; stderr gets one ``listening on ...`` line once
 the bus is open (as tcpdump does), and errors as one line: exit 1 when the bus
@@ -51,13 +56,16 @@ import re
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
 import can
+import yaml
 
+from bus import secoc
 from bus.can_error import CAN_ERR_BUSERROR, CAN_ERR_FLAG
 from bus.cli_common import (
     DEFAULT_DBC,
@@ -71,7 +79,9 @@ from bus.cli_common import (
     run_on_bus,
 )
 from bus.codec import Codec
-from bus.errors import CodecError, UnknownMessage
+from bus.errors import CodecError, ConfigError, UnknownMessage
+from bus.files import read_bounded_text
+from bus.protocol import END_OF_RUN
 
 TOOL = "dump"
 
@@ -137,15 +147,15 @@ class IdFilter:
 
 # ---- message and vehicle selection -----------------------------------------------
 
-_PER_VEHICLE = re.compile(r"(?:ECU|PLANT)_[A-Za-z0-9]+_(\d+)|V2V_BSM_(\d+)")
-_V2V_RX = re.compile(r"V2V_Rx_(\d+)_(\d+)")
+_PER_VEHICLE = re.compile(r"(?:ECU|PLANT)_[A-Za-z0-9]+_(\d+)|(?:V2V|SEC)_BSM_(\d+)|SEC_AccelCmd_(\d+)")
+_V2V_RX = re.compile(r"(?:V2V|SEC)_Rx_(\d+)_(\d+)")
 
 
 def message_vehicles(name: str) -> set[int]:
     """The vehicles a DBC message belongs to (V2V_Rx_src_dst: both ends)."""
     m = _PER_VEHICLE.fullmatch(name)
     if m:
-        return {int(m[1] or m[2])}
+        return {int(m[1] or m[2] or m[3])}
     m = _V2V_RX.fullmatch(name)
     if m:
         return {int(m[1]), int(m[2])}
@@ -251,10 +261,14 @@ def _decimals(scale: float) -> int:
     return 6
 
 
-class Decoder:
-    """``:: NAME(Signal: value unit, ...) E2E ok`` through bus/codec.py."""
+_AUTHENTIC = re.compile(r"(?:ECU_AccelCmd|V2V_BSM)_(\d+)|V2V_Rx_(\d+)_\d+")
 
-    def __init__(self, codec: Codec) -> None:
+
+class Decoder:
+    """``:: NAME(Signal: value unit, ...) E2E ok`` through bus/codec.py; with ``keys`` (sender ->
+    AES-128 key) ``MAC ok`` / ``MAC FAIL`` after a cryptographic PDU (``MAC ?`` without)."""
+
+    def __init__(self, codec: Codec, keys: dict[str, bytes] | None = None) -> None:
         self.codec = codec
         self._layout: dict[str, list[tuple[str, int | None, str]]] = {}
         for m in codec.db.messages:
@@ -266,6 +280,59 @@ class Decoder:
                 integral = float(sig.scale).is_integer() and float(sig.offset).is_integer() and not sig.is_float
                 fields.append((sig.name, None if integral else _decimals(float(sig.scale)), sig.unit or ""))
             self._layout[m.name] = fields
+        self.keys = keys
+        try:
+            self.id_sync: int | None = codec.message("SIM_Sync").frame_id
+        except UnknownMessage:  # another DBC
+            self.id_sync = None
+        self.step: int | None = None  # the last SIM_Sync seen
+        #: SEC frame ID -> (authentic PDU's ID, its authenticator or None without a key)
+        self.sec: dict[int, tuple[int, secoc.Authenticator | None]] = {}
+        for sec_id, name in codec.secoc_authentic.items():
+            owner = _AUTHENTIC.fullmatch(name)
+            try:
+                data_id = codec.e2e_data_id(name)
+            except UnknownMessage:
+                continue
+            if owner is None or data_id is None:
+                continue
+            key = (keys or {}).get(secoc.sender(int(owner[1] or owner[2])))
+            auth = None if key is None else secoc.Authenticator(key, data_id)
+            self.sec[sec_id] = (codec.message(name).frame_id, auth)
+        self.watch = {a for a, _ in self.sec.values()}
+        self.recent: dict[int, deque[bytes]] = {}  # the last authentic PDUs seen, per ID
+
+    def observe(self, msg: can.Message) -> None:
+        """Every frame received (shown or not): the step clock and the authentic PDUs, for the MAC check."""
+        if self.keys is None or msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
+            return
+        fid = msg.arbitration_id
+        if fid in self.watch:
+            self.recent.setdefault(fid, deque(maxlen=secoc.DEPTH)).append(bytes(msg.data))
+        elif fid == self.id_sync and len(msg.data) == 4:
+            step = int.from_bytes(bytes(msg.data), "little")
+            if step != END_OF_RUN:
+                self.step = step
+
+    def mac_verdict(self, msg: can.Message) -> str | None:
+        """``MAC ok`` / ``MAC FAIL`` / ``MAC ?`` for a cryptographic PDU, None for any other frame."""
+        entry = self.sec.get(msg.arbitration_id)
+        if entry is None or msg.is_extended_id:
+            return None
+        authentic, auth = entry
+        data = bytes(msg.data)
+        if auth is None:
+            return "MAC ?"
+        if len(data) != secoc.PDU_LENGTH:
+            return "MAC FAIL"
+        low = data[1] | data[2] << 8
+        # the frames of step k come after SIM_Sync(k), the leader's BSM just before it
+        fv = low if self.step is None else secoc.reconstruct(low, self.step + 1)
+        ok = fv >= 0 and any(p and p[0] == data[0] and auth.mac(p, fv) == data[3:]
+                             for p in reversed(self.recent.get(authentic, ())))
+        if not ok and self.step is None:
+            return "MAC ?"  # no step clock seen yet: the freshness value's high bits are unknown
+        return "MAC ok" if ok else "MAC FAIL"
 
     def describe(self, msg: can.Message) -> str:
         try:
@@ -287,6 +354,9 @@ class Decoder:
         out = f":: {decoded.name}({', '.join(parts)})"
         if decoded.e2e_ok is not None:
             out += " E2E ok" if decoded.e2e_ok else " E2E FAIL"
+        verdict = self.mac_verdict(msg)
+        if verdict is not None:
+            out += " " + verdict
         return out
 
 
@@ -341,7 +411,11 @@ class Sniffer:
                     return "duration"
                 timeout = min(poll, left)
             msg = recv(timeout=timeout)
-            if msg is None or not self.accept(msg):
+            if msg is None:
+                continue
+            if self.decoder is not None:
+                self.decoder.observe(msg)
+            if not self.accept(msg):
                 continue
             write(self.line(msg) + "\n")
             flush()
@@ -371,7 +445,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--decode", action="store_true", help="append the decoded message, signals and E2E verdict")
     parser.add_argument("--dbc", metavar="PATH",
                         help="DBC for --decode/--message/--vehicle (default: the scenario's, else dbc/platoon.dbc)")
+    parser.add_argument("--keys", metavar="FILE",
+                        help="with --decode: SecOC keys (YAML or JSON, sender -> 32 hex digits, as security.key_file): "
+                             "MAC ok / MAC FAIL after each SEC_* frame")
     add_bus_arguments(parser)
+
+
+#: a key file holds a few dozen keys
+MAX_KEY_FILE_BYTES = 64 << 10
+
+
+def load_keys(path: str | Path) -> dict[str, bytes]:
+    """The keys of a key file; ToolError (one line, never a key) if it cannot be used."""
+    path = Path(path)
+    try:
+        text = read_bounded_text(path, MAX_KEY_FILE_BYTES, "key file")
+    except ConfigError as exc:
+        raise ToolError(f"--keys: {exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:  # (only the line: the message could quote the file, i.e. a key)
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ToolError(f"--keys: {path}: not valid YAML or JSON{where}") from None
+    try:
+        return secoc.parse_keys(data, None, f"--keys {path}")
+    except ValueError as exc:
+        raise ToolError(str(exc)) from None
 
 
 def load_codec(path: str | Path) -> Codec:
@@ -389,6 +489,9 @@ def run(args: argparse.Namespace) -> int:
             raise ToolError("--duration must be positive")
         if args.log_format and args.decode:
             raise ToolError("--decode cannot be combined with -L (the log format must stay machine-readable)")
+        if args.keys is not None and not args.decode:
+            raise ToolError("--keys needs --decode (it adds MAC ok / MAC FAIL to the decoded SEC_* frames)")
+        keys = load_keys(args.keys) if args.keys is not None else None
         cfg, scenario = bus_config(args)
         id_filter = IdFilter.parse(args.filter)
         selected, decoder = None, None
@@ -397,7 +500,7 @@ def run(args: argparse.Namespace) -> int:
             if args.message or args.vehicle:
                 selected = select_messages(codec.db, args.message, args.vehicle)
             if args.decode:
-                decoder = Decoder(codec)
+                decoder = Decoder(codec, keys)
         def start(bus):
             sniffer = Sniffer(bus, sys.stdout, channel=channel_name(cfg), log_format=args.log_format,
                               timestamps=args.timestamps, id_filter=id_filter, selected=selected,

@@ -8,6 +8,12 @@ is fresh).  It runs the ECU application (:class:`ecu.logic.EcuLogic`: the contro
 and its fail-safe rules) and answers with its BSM, its acceleration command and its
 status, in that order (the BSMs are on the critical path through the channel emulator).  Frame faults of the run's fault
 plan act on what it sends.
+
+With authentication (a :class:`bus.secoc.Profile`) it signs its BSM and command, each followed by
+its cryptographic PDU (``SEC_BSM_i``, ``SEC_AccelCmd_i``: a dropped frame is not sent, a corrupted
+one is corrupted after signing), and takes a V2V frame only once its ``SEC_Rx`` verifies it
+(freshness value = the step it belongs to, which is the ECU's own step when it comes); one that
+was never verified when it is due is rejected, as a frame failing its E2E check is: the link is lost.
 """
 
 from __future__ import annotations
@@ -19,9 +25,10 @@ from typing import Protocol
 import can
 
 from bus.codec import Codec
-from bus.core import REFUSED_DUPLICATE, REFUSED_LENGTH, FrameCore
+from bus.core import REFUSED_DUPLICATE, REFUSED_LENGTH, REFUSED_MAC, FrameCore
 from bus.errors import CodecError
-from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, STEP_LOW_MASK, TRANSFER
+from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, SECOC_PDU_LENGTH, STEP_LOW_MASK, TRANSFER
+from bus.secoc import Authenticator, Profile, Verifier, sec_frame
 from bus.timing import Lockstep, Timing
 from ecu.controller import ControllerParams
 from ecu.logic import EcuLogic, FailSafeParams
@@ -42,6 +49,14 @@ class EcuFaults(Protocol):
         """The frame as it goes on the bus at step k: None (dropped), corrupted or unchanged."""
         ...
 
+    def send(self, message: str, k: int, frame: can.Message) -> can.Message | None:
+        """The frame the ECU signs at step k (authentication on): None (dropped) or unchanged."""
+        ...
+
+    def wire(self, message: str, k: int, frame: can.Message) -> can.Message:
+        """The signed frame as it goes on the bus at step k: corrupted or unchanged."""
+        ...
+
 
 @dataclass
 class _Rx:
@@ -57,10 +72,11 @@ class EcuCore(FrameCore):
 
     def __init__(self, codec: Codec, params: ControllerParams | PluginSpec, vehicle: int, timing: Timing = LOCKSTEP,
                  failsafe: FailSafeParams = DEFAULT_FAILSAFE, plan: EcuFaults | None = None,
-                 steps: int | None = None) -> None:
+                 steps: int | None = None, secoc: Profile | None = None) -> None:
         """``timing`` says which V2V frames are fresh and which SIM_Sync is the next; ``plan``: the
         run's fault plan (frame faults on this ECU's frames); ``steps``: the run's length (an
-        end-of-run SIM_Sync counts only after step steps-1; None: whenever it comes)."""
+        end-of-run SIM_Sync counts only after step steps-1; None: whenever it comes); ``secoc``:
+        the run's authentication (None: off)."""
         super().__init__()
         self.codec = codec
         self.vehicle = i = vehicle
@@ -80,6 +96,29 @@ class EcuCore(FrameCore):
         self.listen = [self.id_sync, self.id_radar, self.id_ego, *self.id_rx]
         self.triggers = [self.id_sync]  # it answers SIM_Sync only
         self.names = (f"V2V_BSM_{i}", f"ECU_AccelCmd_{i}", f"ECU_Status_{i}")
+        #: authentication: the signers of its BSM and command ((SEC frame ID, authenticator) or
+        #: None), a verifier per V2V hop and the SEC_Rx IDs by hop
+        self.sign_bsm: tuple[int, Authenticator] | None = None
+        self.sign_cmd: tuple[int, Authenticator] | None = None
+        self.verifiers: dict[int, Verifier] = {}
+        self.id_sec_rx: dict[int, int] = {}
+        if secoc is not None and secoc.protects("V2V_BSM"):
+            self.sign_bsm = (msg(f"SEC_BSM_{i}").frame_id, secoc.authenticator(i, self._data_id(f"V2V_BSM_{i}")))
+            for hop in self.id_rx.values():
+                src = i - hop
+                self.id_sec_rx[msg(f"SEC_Rx_{src}_{i}").frame_id] = hop
+                self.verifiers[hop] = secoc.verifier(src, self._data_id(f"V2V_Rx_{src}_{i}"))
+            self.listen += list(self.id_sec_rx)
+        if secoc is not None and secoc.protects("ECU_AccelCmd"):
+            self.sign_cmd = (msg(f"SEC_AccelCmd_{i}").frame_id,
+                             secoc.authenticator(i, self._data_id(f"ECU_AccelCmd_{i}")))
+        #: what it sends, in order, by DBC name
+        self.sends = tuple(n for n, on in ((self.names[0], True), (f"SEC_BSM_{i}", self.sign_bsm is not None),
+                                           (self.names[1], True), (f"SEC_AccelCmd_{i}", self.sign_cmd is not None),
+                                           (self.names[2], True)) if on)
+        #: a frame that came while it is at step s and was not verified is rejected at step s + 1 + carry
+        self.carry = 1 if timing.wall_clock else 0
+        self.mac_rejected = 0  # V2V frames never authenticated (also in rejected and refused)
         self.radar: dict | None = None
         self.ego: dict | None = None
         self.rx: dict[int, _Rx] = {}
@@ -92,9 +131,16 @@ class EcuCore(FrameCore):
         self.answer_from = 0  # steps before this are computed but not answered (after a hang)
         self.ended = False
 
+    def _data_id(self, name: str) -> int:
+        data_id = self.codec.e2e_data_id(name)
+        assert data_id is not None, f"{name} has no E2EDataID"
+        return data_id
+
     def bus_off(self) -> None:
         """The connection was cut: what was received and not yet used is gone with it."""
         self.rx.clear()
+        for ver in self.verifiers.values():
+            ver.clear()
         self.radar = self.ego = None
         self.last_step = None  # steps went by while it was off: the next SIM_Sync is taken
 
@@ -107,6 +153,16 @@ class EcuCore(FrameCore):
         """Take one received frame; return the frames to send (only on SIM_Sync)."""
         fid = frame.arbitration_id
         if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
+            return []
+        hop = self.id_sec_rx.get(fid) if self.id_sec_rx else None
+        if hop is not None:  # a cryptographic PDU: it verifies a V2V frame that came before it, or none
+            data = bytes(frame.data)
+            if len(data) != SECOC_PDU_LENGTH:
+                self.refuse(REFUSED_LENGTH)
+            elif self.last_step is not None:  # (no step yet: nothing pending it could verify)
+                got = self.verifiers[hop].cryptographic(data, self.last_step)
+                if got is not None:
+                    self.deliver(*got)
             return []
         try:
             # the plant sends one of each per step, right before SIM_Sync: the last one counts,
@@ -123,8 +179,13 @@ class EcuCore(FrameCore):
                 self.ego = ego
             elif fid in self.id_rx:
                 d = self.codec.decode(frame)
-                self.deliver(self.id_rx[fid], float(d.signals["Accel"]), d.counter, bool(d.e2e_ok), frame.timestamp,
-                             float(d.signals["Position"]))
+                rx = (self.id_rx[fid], float(d.signals["Accel"]), d.counter, bool(d.e2e_ok), frame.timestamp,
+                      float(d.signals["Position"]))
+                if self.verifiers:  # it waits for its SEC_Rx
+                    self.verifiers[rx[0]].authentic(bytes(frame.data), rx, -1 if self.last_step is None
+                                                    else self.last_step)
+                else:
+                    self.deliver(*rx)
             elif fid == self.id_sync:
                 k = self.codec.decode(frame).signals["Step"]
             else:
@@ -176,6 +237,13 @@ class EcuCore(FrameCore):
                 for hop, rx in got.items()}
 
     def step(self, k: int) -> list[can.Message]:
+        if self.verifiers:  # V2V frames of the steps before that no SEC_Rx verified: rejected
+            for ver in self.verifiers.values():
+                n = ver.end_step(k - self.carry)
+                if n:
+                    self.rejected += n
+                    self.mac_rejected += n
+                    self.refused[REFUSED_MAC] = self.refused.get(REFUSED_MAC, 0) + n
         r1, r2 = self._v2v(1, k), self._v2v(2, k)
         a1 = None if r1 is None else r1.accel
         a2 = None if r2 is None else r2.accel
@@ -203,7 +271,25 @@ class EcuCore(FrameCore):
         if k < self.answer_from:
             return []  # a step it slept through: the plant has moved on
         plan = self.plan
+        if self.sign_bsm is not None or self.sign_cmd is not None:
+            return [*self._secured(bsm, k, frames[0], self.sign_bsm), *self._secured(cmd, k, frames[1], self.sign_cmd),
+                    frames[2]]
         if plan:
             sent = (plan.tx(bsm, k, frames[0]), plan.tx(cmd, k, frames[1]))
             frames = [x for x in sent if x is not None] + [frames[2]]
         return frames
+
+    def _secured(self, name: str, k: int, frame: can.Message,
+                 sign: tuple[int, Authenticator] | None) -> list[can.Message]:
+        """The frame of step k and its cryptographic PDU (if ``sign``): the fault plan's drop acts
+        before signing, its corruption after (on the wire)."""
+        plan = self.plan
+        if not plan:
+            return [frame] if sign is None else [frame, sec_frame(sign[0], sign[1], bytes(frame.data), k)]
+        sent = plan.send(name, k, frame)
+        if sent is None:
+            return []
+        out = [plan.wire(name, k, sent)]
+        if sign is not None:
+            out.append(sec_frame(sign[0], sign[1], bytes(sent.data), k))
+        return out

@@ -16,6 +16,7 @@ from bus import busload, dbcgen, hub_cli, recorder, rta, sniffer
 from bus.cli_common import DEFAULT_DBC, ScenarioBus
 from bus.codec import Codec
 from bus.errors import ConfigError, DbcError, exit_status
+from bus.secoc import MESSAGES as SECOC_MESSAGES
 from bus.stats import DEFAULT_BITRATE, dbc_bitrate
 from ecu.ploeg import PloegParams
 from ecusim import analysis, compare, controllers, node_cli, params
@@ -208,21 +209,24 @@ def cmd_rta(args: argparse.Namespace) -> int:
         dbc_path = sc.dbc
         followers: int | None = args.followers if args.followers is not None else sc.platoon.followers
         scenario_bitrate = sc.bus.bitrate
+        secoc: tuple[str, ...] = sc.security.messages if sc.security.enabled or args.secoc else ()
     else:
         dbc_path = Path(args.dbc) if args.dbc else DEFAULT_DBC
         codec = Codec.load(dbc_path)
         followers, scenario_bitrate = args.followers, None
+        secoc = SECOC_MESSAGES if args.secoc else ()
     bitrate = args.bitrate or scenario_bitrate or dbc_bitrate(codec) or DEFAULT_BITRATE
-    messages = rta.messages_from_dbc(codec, followers, include_bench=args.include_bench)
+    messages = rta.messages_from_dbc(codec, followers, include_bench=args.include_bench, secoc=secoc)
     result = rta.analyse(messages, bitrate, stop_at_deadline=not args.full)
     n = followers if followers is not None else rta.dbc_followers(codec)
     source = {"scenario": args.scenario, "dbc": _shown(dbc_path), "followers": n,
-              "bench_messages": bool(args.include_bench)}
+              "bench_messages": bool(args.include_bench), "secoc_messages": list(secoc)}
     if args.json:
         print(json.dumps(source | result.to_dict(), indent=2))
     else:
         title = (f"rta {_shown(dbc_path)}: {n} followers, {len(messages)} messages"
-                 f"{' (with the bench frames)' if args.include_bench else ''}, {bitrate} bit/s, "
+                 f"{' (with the bench frames)' if args.include_bench else ''}"
+                 f"{' (with the SecOC PDUs of ' + ', '.join(secoc) + ')' if secoc else ''}, {bitrate} bit/s, "
                  "worst-case stuffing (Davis et al. 2007)")
         print(rta.format_report(result, title))
     return 0 if result.schedulable else 1
@@ -282,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bitrate", type=int, metavar="B", help="bit/s (default: the DBC's Baudrate, else 500000)")
     p.add_argument("--include-bench", action="store_true",
                    help="also analyse the test bench's SIM_Sync, CHAN_Done and SIM_Fault frames")
+    p.add_argument("--secoc", action="store_true",
+                   help="also the SecOC cryptographic PDUs (SEC_*; with a scenario: those of its security.messages, "
+                        "which a scenario with security enabled includes anyway)")
     p.add_argument("--full", action="store_true",
                    help="iterate a message that misses its deadline to the end (exact R, not a lower bound)")
     p.add_argument("--json", action="store_true", help="print the analysis as JSON")

@@ -43,7 +43,7 @@ from ecusim import analysis
 from ecusim.metrics import summary, trajectory_csv
 from ecusim.params import load_codec
 from ecusim.result import RunResult
-from ecusim.scenario import Scenario, load_scenario, parse_scenario
+from ecusim.scenario import REVEAL_KEYS, Scenario, load_scenario, parse_scenario
 from ecusim.supervisor import Supervisor
 from ecusim.twin import run_twin
 from plant.record import mode_switch_events
@@ -125,7 +125,7 @@ def with_policy(sc: Scenario, policy: str, name: str | None = None) -> Scenario:
 
 def with_loss(sc: Scenario, loss: dict) -> Scenario:
     """A copy with channel.loss replaced (validated like a scenario file)."""
-    data = sc.model_dump(mode="json")
+    data = sc.model_dump(mode="json", context={REVEAL_KEYS: True})  # (re-validated, not written)
     data["channel"]["loss"] = loss
     return parse_scenario(data, Path("/"), f"{sc.name} (loss {loss})")
 
@@ -291,7 +291,11 @@ def load_run(folder: Path, codec):
 
 
     folder = Path(folder)
-    sc = parse_scenario(yaml.safe_load((folder / "scenario.yaml").read_text()), folder, str(folder / "scenario.yaml"))
+    data = yaml.safe_load((folder / "scenario.yaml").read_text())
+    security = data.get("security") if isinstance(data, dict) else None
+    if isinstance(security, dict) and security.get("keys"):
+        security["keys"] = None  # "<redacted>" in a run folder: the results need no keys
+    sc = parse_scenario(data, folder, str(folder / "scenario.yaml"))
     with (folder / "trajectory.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
     n1 = sc.platoon.followers + 1

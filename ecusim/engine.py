@@ -54,8 +54,11 @@ class FrameEngine:
         self.n = n = sc.platoon.followers
         self.timing = params.timing(sc)
         self.ctrl, self.failsafe = params.controller(sc), params.ecu_failsafe(sc)
-        self.stepper = PlantStepper(codec, params.plant_params(sc), self.plan, self.timing)
-        self.channel = ChannelCore(codec, params.channel(sc), n, self.plan, self.timing, steps=self.stepper.steps)
+        self.secoc = params.security(sc)
+        self.stepper = PlantStepper(codec, params.plant_params(sc), self.plan, self.timing, self.secoc)
+        self.channel = ChannelCore(codec, params.channel(sc), n, self.plan, self.timing, steps=self.stepper.steps,
+                                   secoc=self.secoc)
+        self.mac_retired: dict[int, int] = {}  # V2V MAC rejections of ECU cores replaced by a restart
         self.ecus: dict[int, EcuCore] = {i: self.new_ecu(i) for i in range(1, n + 1)}
         #: every node but the plant, as the bus addresses them: 0 = the channel, i = ECU i
         self.nodes: list[Node] = [self.channel, *self.ecus.values()]
@@ -75,7 +78,8 @@ class FrameEngine:
                 self.clock.on_delivered = self.deliveries.append
 
     def new_ecu(self, i: int) -> EcuCore:
-        return EcuCore(self.codec, self.ctrl, i, self.timing, self.failsafe, self.plan, steps=self.stepper.steps)
+        return EcuCore(self.codec, self.ctrl, i, self.timing, self.failsafe, self.plan, steps=self.stepper.steps,
+                       secoc=self.secoc)
 
     def _route(self) -> None:
         """Which nodes read each ID (the filters each node sets on its bus)."""
@@ -116,6 +120,9 @@ class FrameEngine:
         for i in range(1, self.n + 1):
             state, before = plan.ecu_state(i, k), self.state[i]
             if plan.ecu_restarts(i, k):
+                old = self.ecus[i].mac_rejected
+                if old:
+                    self.mac_retired[i] = self.mac_retired.get(i, 0) + old
                 self.ecus[i] = self.nodes[i] = self.new_ecu(i)  # a new process: nothing of the old one survives
             elif state == "off" and before != "off":
                 self.ecus[i].bus_off()  # killed or cut off: what it had received is gone
@@ -275,6 +282,10 @@ class FrameEngine:
 
     def result(self, wall_time_s: float = 0.0) -> RunResult:
         rec = self.stepper.recording(wall_time_s)
+        if self.secoc is not None:  # the ECUs' V2V frames no authenticator verified, per ECU
+            rec.counters["mac_rejected_v2v"] = {
+                f"ecu{i}": n for i in self.ecus
+                if (n := self.ecus[i].mac_rejected + self.mac_retired.get(i, 0))}
         if self.medium is not None and self.can_events:
             rec.events = [*rec.events, *self.can_events]
         return RunResult.of(self.sc, rec)

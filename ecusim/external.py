@@ -41,13 +41,15 @@ def contract(sc: Scenario, codec: Codec, node: str) -> Contract:
     """What ``node`` (``ecu<i>`` or ``channel``) reads and sends in this scenario."""
     name = {m.frame_id: m.name for m in codec.db.messages}
     if node == "channel":
-        ch = ChannelCore(codec, params.channel(sc), sc.platoon.followers)
+        ch = ChannelCore(codec, params.channel(sc), sc.platoon.followers, secoc=params.security(sc))
+        forwards = [name[i] for j, rx in enumerate(ch.rx_ids)
+                    for i in ((rx, ch.sec_rx_ids[j]) if ch.sec_rx_ids else (rx,))]
         return Contract(node, tuple(name[i] for i in ch.listen),
-                        (*(name[i] for i in ch.rx_ids), "CHAN_Done"),
+                        (*forwards, "CHAN_Done"),
                         "the BSM that completes a step (all followers' and the leader's), else half a period "
                         "after SIM_Sync")
-    ecu = EcuCore(codec, params.controller_params(sc), int(node[3:]))
-    return Contract(node, tuple(name[i] for i in ecu.listen), ecu.names, "SIM_Sync")
+    ecu = EcuCore(codec, params.controller_params(sc), int(node[3:]), secoc=params.security(sc))
+    return Contract(node, tuple(name[i] for i in ecu.listen), ecu.sends, "SIM_Sync")
 
 
 def vehicles(sc: Scenario) -> list[int]:
@@ -68,6 +70,10 @@ def announcement(sc: Scenario, codec: Codec, host: str, port: int, channel: str)
         lines.append(f"  DBC {dbc}")
         lines.append("  reads  " + ", ".join(f"{n} 0x{msg(n).frame_id:03X}" for n in c.reads))
         lines.append(f"  sends  {', '.join(f'{n} 0x{msg(n).frame_id:03X}' for n in c.sends)} after {c.trigger}")
+        if sc.security.enabled and node != "channel":
+            source = "security.key_file" if sc.security.key_file else "security.keys" if sc.security.keys else \
+                "derived from the seed (bus/secoc.py derive_keys)"
+            lines.append(f"  authentication: SecOC {sc.security.profile} (bus/secoc.py), the key of {node}: {source}")
     if mode == "lockstep":
         lines.append(f"  lockstep: answer within {ext.answer_timeout_s:g} s of wall time, else the step closes "
                      f"without you (the plant's command monitor takes over); docs/device-under-test.md")

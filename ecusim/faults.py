@@ -241,11 +241,23 @@ class FaultPlan:
         return bytes(b)
 
     def tx(self, message: str, k: int, frame: can.Message) -> can.Message | None:
-        """The frame as the sender puts it on the bus at step k: None (dropped), corrupted or unchanged."""
+        """The frame as the sender puts it on the bus at step k: None (dropped), corrupted or
+        unchanged (:meth:`send`, then :meth:`wire`)."""
+        sent = self.send(message, k, frame)
+        return None if sent is None else self.wire(message, k, sent)
+
+    def send(self, message: str, k: int, frame: can.Message) -> can.Message | None:
+        """What the sender hands to its SecOC at step k (which signs it): None (dropped) or unchanged.
+        A dropped message is not sent at all, its cryptographic PDU neither."""
+        if self.faults and self.dropped(message, k):
+            return None
+        return frame
+
+    def wire(self, message: str, k: int, frame: can.Message) -> can.Message:
+        """The frame on the wire at step k, after the sender's SecOC signed it: corrupted or unchanged
+        (a corrupted authentic PDU then fails its MAC, as a frame hit on the wire would)."""
         if not self.faults:
             return frame
-        if self.dropped(message, k):
-            return None
         a = self.corruption(message, k)
         if a is None:
             return frame

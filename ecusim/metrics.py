@@ -80,6 +80,14 @@ def summary(r: RunResult) -> dict:
         out["failsafe"] = failsafe_summary(r)
     if r.scenario.faults:
         out["faults"] = describe(FaultPlan(r.scenario))
+    sec = r.scenario.security
+    if sec.enabled:  # (the keys never: only what is protected and what was rejected)
+        out["security"] = {
+            "profile": sec.profile, "messages": list(sec.messages),
+            "window_steps": sec.window_steps if r.scenario.timing.mode == "realtime" else 0,
+            "mac_rejected_commands": r.counters.get("mac_rejected_commands", 0),
+            "mac_rejected_v2v": dict(r.counters.get("mac_rejected_v2v", {})),
+        }
     return out
 
 

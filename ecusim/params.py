@@ -23,6 +23,7 @@ from bus.factory import BusSpec
 from bus.hub_medium import MediumConfig
 from bus.medium import MediumParams
 from bus.protocol import BITRATE
+from bus.secoc import Profile
 from bus.stats import dbc_bitrate
 from bus.timing import BusLockstep, Lockstep, Realtime, Timing
 from ecu.controller import ControllerParams, Mode
@@ -38,6 +39,7 @@ from ecusim.scenario import (
     Scenario,
     ScenarioError,
     TraceLoss,
+    security_keys,
 )
 from plant.fallback import MonitorParams
 from plant.leader import LeaderProfile, ProfileError
@@ -127,6 +129,16 @@ def timing(sc: Scenario) -> Timing:
     if sc.bus.medium == "can":
         return BusLockstep(period_s=sc.dt)
     return Lockstep()
+
+
+def security(sc: Scenario) -> Profile | None:
+    """The run's authentication (bus.secoc), None when ``security.enabled`` is off. The receivers'
+    window is ``security.window_steps`` in real time, 0 in lockstep (exactly the expected step)."""
+    s = sc.security
+    if not s.enabled:
+        return None
+    window = s.window_steps if sc.timing.mode == "realtime" else 0
+    return Profile(keys=security_keys(sc), messages=frozenset(s.messages), window=window)
 
 
 def medium(sc: Scenario, codec: Codec) -> MediumParams | None:

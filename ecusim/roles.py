@@ -70,7 +70,7 @@ def run_ecu(sc: Scenario, vehicle: int, spec: BusSpec, codec: Codec, report: Rep
             control: Control | None = None, injected: Injected = ()) -> int:
     timing, plan = params.timing(sc), plan_for(sc, injected)
     core = EcuCore(codec, params.controller(sc), vehicle, timing, params.ecu_failsafe(sc), plan,
-                   steps=params.steps(sc))
+                   steps=params.steps(sc), secoc=params.security(sc))
     return serve(spec, core, timing, report, f"ecu{vehicle}", control, plan,
                  medium=params.node_medium(sc, codec, medium_node(f"ecu{vehicle}")))
 
@@ -78,7 +78,8 @@ def run_ecu(sc: Scenario, vehicle: int, spec: BusSpec, codec: Codec, report: Rep
 def run_channel(sc: Scenario, spec: BusSpec, codec: Codec, report: Report = print_report,
                 control: Control | None = None, injected: Injected = ()) -> int:
     timing, plan = params.timing(sc), plan_for(sc, injected)
-    core = ChannelCore(codec, params.channel(sc), sc.platoon.followers, plan, timing, steps=params.steps(sc))
+    core = ChannelCore(codec, params.channel(sc), sc.platoon.followers, plan, timing, steps=params.steps(sc),
+                       secoc=params.security(sc))
     deadline_s = timing.channel_deadline_s
     if deadline_s is None and external.vehicles(sc):  # lockstep: an outside ECU's BSM is waited for so long
         deadline_s = sc.external.answer_timeout_s
@@ -236,7 +237,7 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
     timing, plan = params.timing(sc), plan_for(sc, injected)
     if timing.wall_clock and sc.bus.medium == "can":  # the step clock just below the hub's medium
         realtime_priority("plant", PLANT_PRIORITY)
-    stepper = PlantStepper(codec, params.plant_params(sc), plan, timing)
+    stepper = PlantStepper(codec, params.plant_params(sc), plan, timing, params.security(sc))
     mp = params.medium(sc, codec)
     ph = None if mp is None else params.phases(sc, mp)
     outside = Outside(tuple(external.vehicles(sc)), "channel" in sc.external.nodes, sc.external.answer_timeout_s)

@@ -28,9 +28,12 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    SecretStr,
+    SerializationInfo,
     TypeAdapter,
     ValidationError,
     ValidationInfo,
+    field_serializer,
     field_validator,
     model_validator,
 )
@@ -38,6 +41,8 @@ from pydantic import (
 from bus.errors import ConfigError
 from bus.files import read_bounded_text
 from bus.protocol import FAULT_KINDS, FRAME_FAULT_MESSAGES, MAX_FOLLOWERS
+from bus.secoc import MESSAGES as SECOC_MESSAGES
+from bus.secoc import REDACTED, derive_keys, parse_keys, senders
 from ecusim import controllers
 
 #: at most one error line this long (a 100k-character key or value is cut, control characters escaped)
@@ -116,6 +121,13 @@ MAX_OPTIONS, OPTION_KEY_RE, MAX_OPTION_STR = 32, r"^[A-Za-z_][A-Za-z0-9_]{0,63}$
 MAX_PATH = 4096
 #: files a scenario names: a profile of a day at 10 Hz is ~30 MB; a trace; the DBC (~100 kB for 63 followers)
 MAX_PROFILE_BYTES, MAX_TRACE_BYTES, MAX_DBC_BYTES = 64 << 20, 64 << 20, 16 << 20
+#: a key file holds 64 keys of a line each (~3 kB); 64 KiB leaves room for comments
+MAX_KEY_FILE_BYTES = 64 << 10
+#: security.window_steps: the receivers' freshness window in real time, at most 100 steps (10 s
+#: at dt = 0.1 s; the 16-bit freshness value would reach 32767)
+MAX_WINDOW_STEPS = 100
+#: the context key that makes a JSON dump keep the keys (in-memory round trips only, never written)
+REVEAL_KEYS = "reveal_keys"
 
 
 class _Strict(BaseModel):
@@ -605,6 +617,93 @@ class TimingConfig(_Strict):
     speedup: Annotated[float, _fin(hi=MAX_SPEEDUP, gt=0)] = 1.0
 
 
+class SecurityConfig(_Strict):
+    """SecOC-style authentication (bus.secoc, AUTOSAR SecOC with a split cryptographic PDU): off by
+    default.  ``messages``: the protected ones (V2V_BSM includes its forwards V2V_Rx).  One AES-128
+    key per sender (``plant`` for the leader's BSM, ``ecu1`` ..): ``keys`` (32 hex digits each) or
+    ``key_file`` (a YAML or JSON mapping sender -> key), at most one of them; a sender without a
+    key gets one derived from ``seed`` (HKDF-SHA256: bench test keys, not secrets).  Keys are never
+    written: a dumped scenario says "<redacted>".  ``window_steps``: real time only, receivers take
+    a freshness value of steps [expected - W, expected] (lockstep: exactly the expected step)."""
+
+    enabled: bool = False
+    profile: Literal["cmac40-fv16"] = "cmac40-fv16"  # (bus.secoc.PROFILE)
+    messages: Annotated[tuple[Literal["ECU_AccelCmd", "V2V_BSM"], ...], Field(max_length=len(SECOC_MESSAGES))] = \
+        ("ECU_AccelCmd", "V2V_BSM")
+    keys: Annotated[dict[Annotated[str, Field(max_length=16)], SecretStr], Field(max_length=MAX_FOLLOWERS + 1)] \
+        | None = None
+    key_file: Path | None = None
+    window_steps: Annotated[int, Field(ge=0, le=MAX_WINDOW_STEPS)] = 2
+
+    _path = field_validator("key_file")(_check_path)
+
+    @field_validator("keys", mode="before")
+    @classmethod
+    def _hex(cls, keys: Any) -> Any:
+        if isinstance(keys, dict):  # checked here so that no error can show a key (pydantic's may show input)
+            plain = {k: v.get_secret_value() if isinstance(v, SecretStr) else v for k, v in keys.items()}
+            parse_keys(plain)
+            return plain
+        return keys
+
+    @field_validator("messages")
+    @classmethod
+    def _messages(cls, messages: tuple[str, ...]) -> tuple[str, ...]:
+        if not messages:
+            raise ValueError("name at least one of ECU_AccelCmd, V2V_BSM (or set enabled: false)")
+        if len(set(messages)) != len(messages):
+            raise ValueError("a message is named twice")
+        return messages
+
+    @model_validator(mode="after")
+    def _one_source(self) -> Self:
+        if self.keys is not None and self.key_file is not None:
+            raise ValueError("give at most one of keys and key_file")
+        return self
+
+    @field_serializer("keys")
+    def _redact(self, keys: dict[str, SecretStr] | None, info: SerializationInfo) -> Any:
+        """Keys are never written: JSON dumps (scenario.yaml, studies) say "<redacted>"."""
+        if keys is None or not info.mode_is_json():
+            return keys
+        if isinstance(info.context, dict) and info.context.get(REVEAL_KEYS):
+            return {k: v.get_secret_value() for k, v in keys.items()}
+        return dict.fromkeys(keys, REDACTED)
+
+
+def _read_key_file(path: Path) -> Any:
+    text = read_bounded_text(path, MAX_KEY_FILE_BYTES, "security.key_file", ScenarioError)
+    try:
+        why = check_yaml_shape(text)
+        if why is not None:
+            raise ScenarioError(f"security.key_file: {path}: {why}")
+        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except yaml.YAMLError as exc:  # (only the line: the message could quote the file, i.e. a key)
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ScenarioError(f"security.key_file: {path}: not valid YAML or JSON{where}") from None
+    except (ValueError, TypeError, OverflowError, RecursionError, MemoryError) as exc:
+        raise ScenarioError(f"security.key_file: {path}: not valid YAML or JSON ({type(exc).__name__})") from None
+
+
+def security_keys(sc: Scenario) -> dict[str, bytes]:
+    """The AES-128 key of every sender of the run: from ``security.keys`` or ``security.key_file``,
+    else derived from the seed (bus.secoc.derive_keys). ScenarioError (one line, never a key) for a
+    key file that is missing, unreadable or holds a bad key or an unknown sender."""
+    sec, n = sc.security, sc.platoon.followers
+    given: dict[str, bytes] = {}
+    try:
+        if sec.keys is not None:
+            given = parse_keys({k: v.get_secret_value() for k, v in sec.keys.items()}, n, "security.keys")
+        elif sec.key_file is not None:
+            given = parse_keys(_read_key_file(sec.key_file), n, f"security.key_file {sec.key_file}")
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    names = senders(n)
+    derived = derive_keys(sc.seed, [s for s in names if s not in given])
+    return {s: given[s] if s in given else derived[s] for s in names}
+
+
 MAX_CONNECT_TIMEOUT_S = 3600.0
 #: the nodes ``external:`` may name: the channel emulator and ECUs (``ecu<i>``)
 EXTERNAL_RE = r"channel|ecu[1-9]\d*"
@@ -655,6 +754,8 @@ class Scenario(_Strict):
     failsafe: FailSafeConfig = FailSafeConfig()
     #: nodes connected from outside (devices under test), not started by ``ecu-sim up``
     external: ExternalConfig = ExternalConfig()
+    #: SecOC-style authentication of commands and V2V frames (off by default)
+    security: SecurityConfig = SecurityConfig()
     dbc: Path = Path("../dbc/platoon.dbc")
     #: relative to the working directory, and must stay under it (an explicit --out may go anywhere)
     output_dir: Path = Path("runs")
@@ -701,6 +802,12 @@ class Scenario(_Strict):
                 raise ValueError(f"bus.sync_offset + bus.compute_delay ({b.sync_offset + b.compute_delay:g} s) must be "
                                  f"shorter than the step (dt = {self.dt:g} s)")
         check_external(self)
+        keys = self.security.keys
+        if keys:
+            try:
+                parse_keys({k: v.get_secret_value() for k, v in keys.items()}, n, "security.keys")
+            except ValueError as exc:
+                raise ValueError(str(exc)) from None
         lead = self.leader.lead_in
         if lead is not None and abs(round(lead.duration / self.dt) * self.dt - lead.duration) > 1e-9:
             raise ValueError(f"leader.lead_in.duration: {lead.duration} s is not a whole number of steps "
@@ -902,6 +1009,11 @@ def parse_scenario(data: Any, base_dir: Path, source: str = "<scenario>") -> Sce
         trace = sc.channel.loss.model_copy(update={"path": (base_dir / sc.channel.loss.path).resolve()})
         update["channel"] = sc.channel.model_copy(update={"loss": trace})
         files.append(("channel.loss.path", trace.path, MAX_TRACE_BYTES))
+    if sc.security.key_file is not None:
+        security = sc.security.model_copy(update={"key_file": (base_dir / sc.security.key_file).resolve()})
+        update["security"] = security
+        if security.enabled:
+            files.append(("security.key_file", security.key_file, MAX_KEY_FILE_BYTES))
     sc = sc.model_copy(update=update)
     for key, path, limit in files:
         if not path.is_file():
@@ -912,6 +1024,11 @@ def parse_scenario(data: Any, base_dir: Path, source: str = "<scenario>") -> Sce
             raise ScenarioError(f"{source}: {key}: cannot read {path} ({exc.strerror})") from None
         if size > limit:
             raise ScenarioError(f"{source}: {key}: {path} is {size} bytes, more than the limit of {limit}")
+    if sc.security.enabled:
+        try:
+            security_keys(sc)  # a key file's keys are checked now, not when the nodes start
+        except ScenarioError as exc:
+            raise ScenarioError(f"{source}: {exc}") from None
     return sc
 
 
@@ -1006,5 +1123,5 @@ def with_overrides(sc: Scenario, *, seed: int | None = None, port: int | None = 
 
 
 def dump_scenario(sc: Scenario) -> str:
-    """The resolved scenario as YAML (written into every run folder)."""
+    """The resolved scenario as YAML (written into every run folder; keys "<redacted>")."""
     return yaml.safe_dump(sc.model_dump(mode="json"), sort_keys=False)

@@ -643,6 +643,9 @@ class Supervisor:
                 for reason, count in n.last["refused"].items():
                     counts[reason] = counts.get(reason, 0) + count
         summary["refused_frames"] = refused
+        if isinstance(summary.get("security"), dict):  # the ECUs' V2V frames no authenticator verified
+            summary["security"]["mac_rejected_v2v"] = {
+                name: counts["mac"] for name, counts in refused.items() if name.startswith("ecu") and counts.get("mac")}
         if self.plan:
             summary["faults"] = describe(self.plan)
         if self.sc.external.nodes:  # the devices under test: the plant's count of late steps, and who connected

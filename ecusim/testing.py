@@ -40,7 +40,7 @@ from ecusim import params
 from ecusim.faults import describe
 from ecusim.metrics import summary, write_run
 from ecusim.result import RunResult
-from ecusim.scenario import FaultConfig, Scenario, ScenarioError, load_scenario, parse_scenario
+from ecusim.scenario import REVEAL_KEYS, FaultConfig, Scenario, ScenarioError, load_scenario, parse_scenario
 from ecusim.supervisor import Supervisor
 from ecusim.twin import Twin
 
@@ -54,7 +54,7 @@ def scenario(source: ScenarioSource, base_dir: str | Path = ".", **overrides: An
     """A scenario from a file, a mapping or a Scenario, with top-level keys replaced
     (``duration=30``, ``platoon={"followers": 5}``: nested mappings are merged)."""
     if isinstance(source, Scenario):
-        data, base = source.model_dump(mode="json", exclude_none=True), Path(".")
+        data, base = source.model_dump(mode="json", exclude_none=True, context={REVEAL_KEYS: True}), Path(".")
     elif isinstance(source, dict):
         data, base = dict(source), Path(base_dir)
     else:
@@ -200,7 +200,7 @@ class Run:
             raise ValueError(f"engine must be 'lockstep' or 'twin', not {engine!r}")
         faults = [fault(f) if isinstance(f, dict) else f.model_dump(mode="json", exclude_none=True) for f in faults]
         if faults:
-            data = sc.model_dump(mode="json", exclude_none=True)
+            data = sc.model_dump(mode="json", exclude_none=True, context={REVEAL_KEYS: True})
             data["faults"] = [*data.get("faults", []), *faults]
             sc = parse_scenario(data, Path("."), "<scenario>")
         if engine == "lockstep" and sc.timing.mode != "lockstep":

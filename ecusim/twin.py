@@ -14,6 +14,13 @@ fault every frame is sent, valid and fresh, every link the loss model delivers i
 and accepted, every command is applied, and the tests assert that the twin equals the frame
 engine for every fault kind.
 
+With authentication (``security.enabled``) the fast path is unchanged: without a fault every
+authentic PDU is followed by its cryptographic PDU, signed with the sender's key and the step as
+freshness value, so every one verifies; the receivers' state it skips (the last accepted
+freshness value) cannot change a later step in lockstep, where the window admits exactly the
+expected step, which is newer than any accepted before.  On the CAN medium the cryptographic
+PDUs are counted in the phases the fast path must fit (:meth:`Twin._fits`).
+
 Step k (DESIGN section 3), state k held by the plant:
   1. plant: radar/ego of state k, leader BSM with u0(k);
   2. ECU i: alpha/beta from the BSMs of step k-1 that the channel delivered,
@@ -83,11 +90,17 @@ class Twin(FrameEngine):
             return frame_bits(msg(name).length, False, "max")
 
         block = c("PLANT_CmdMonitor")  # the longest frame (8 bytes) on the bus
-        plant = n * (c("PLANT_Radar_1") + c("PLANT_Ego_1")) + c("V2V_BSM_0")
-        answers = n * (c("ECU_AccelCmd_1") + c("V2V_BSM_1"))
-        rest = (2 * n - 1) * c("V2V_Rx_0_1") + n * c("ECU_Status_1")
+        sec = self.secoc
+        bsm_sec = sec is not None and sec.protects("V2V_BSM")  # SEC_BSM_j and SEC_Rx after each BSM, forward
+        cmd_sec = sec is not None and sec.protects("ECU_AccelCmd")
+        plant = n * (c("PLANT_Radar_1") + c("PLANT_Ego_1")) + c("V2V_BSM_0") + (c("SEC_BSM_0") if bsm_sec else 0)
+        answers = n * (c("ECU_AccelCmd_1") + c("V2V_BSM_1") + (c("SEC_AccelCmd_1") if cmd_sec else 0)
+                       + (c("SEC_BSM_1") if bsm_sec else 0))
+        rest = (2 * n - 1) * (c("V2V_Rx_0_1") + (c("SEC_Rx_0_1") if bsm_sec else 0)) + n * c("ECU_Status_1")
         start = ph.sync + ph.compute
-        queues = 2 * n + 1 <= self.mp.tx_queue and 2 * n - 1 <= self.mp.tx_queue and 3 <= self.mp.tx_queue
+        per_fwd = 2 if bsm_sec else 1
+        queues = (2 * n + 1 + bsm_sec <= self.mp.tx_queue and per_fwd * (2 * n - 1) <= self.mp.tx_queue
+                  and 3 + bsm_sec + cmd_sec <= self.mp.tx_queue)
         return (queues and plant + block <= ph.sync and start + block + answers <= ph.channel
                 and ph.channel + ph.latency + block + answers + rest <= ph.period)
 

@@ -16,6 +16,13 @@ applies the sensor and frame faults to what it sends, does not wait (lockstep)
 for the frames of an ECU or channel the plan says is silent, and runs the
 command monitor (:mod:`plant.fallback`) on every missing command, reporting it
 in ``PLANT_CmdMonitor``.
+
+Authentication (a :class:`bus.secoc.Profile`): the plant signs the leader's BSM (``SEC_BSM_0``
+right after it) and takes a command only once its ``SEC_AccelCmd_i`` verifies it (freshness value
+= step k, paired by the message link, newest first: the first command of the step that verifies is
+applied, a forged one before it is not); a command no authenticator verified by the end of the
+step is rejected (``mac_reject`` event, ``mac_rejected_commands``) and the command monitor treats
+it as missing.
 """
 
 from __future__ import annotations
@@ -30,7 +37,16 @@ from bus import loss
 from bus.codec import Codec
 from bus.core import REFUSED_LENGTH, REFUSED_VALUE
 from bus.errors import CodecError
-from bus.protocol import END_OF_RUN, LEADER_MODE, MODE_CHOICES, NO_STATUS, STEP_LOW_MASK, counter_of
+from bus.protocol import (
+    END_OF_RUN,
+    LEADER_MODE,
+    MODE_CHOICES,
+    NO_STATUS,
+    SECOC_PDU_LENGTH,
+    STEP_LOW_MASK,
+    counter_of,
+)
+from bus.secoc import Authenticator, Profile, Verifier, sec_frame
 from bus.timing import Lockstep, Timing
 from plant.core import PlantCore
 from plant.fallback import OK, CommandMonitor, MonitorParams
@@ -64,6 +80,14 @@ class PlantFaults(Protocol):
         """The frame as it goes on the bus at step k: None (dropped), corrupted or unchanged."""
         ...
 
+    def send(self, message: str, k: int, frame: can.Message) -> can.Message | None:
+        """The frame the plant signs at step k (authentication on): None (dropped) or unchanged."""
+        ...
+
+    def wire(self, message: str, k: int, frame: can.Message) -> can.Message:
+        """The signed frame as it goes on the bus at step k: corrupted or unchanged."""
+        ...
+
     def ecu_silent(self, i: int, k: int) -> bool:
         """ECU i sends nothing at step k (crashed, hung, restarting, off the bus)."""
         ...
@@ -94,7 +118,7 @@ class PlantParams:
 
 class PlantStepper:
     def __init__(self, codec: Codec, params: PlantParams, plan: PlantFaults | None = None,
-                 timing: Timing = LOCKSTEP) -> None:
+                 timing: Timing = LOCKSTEP, secoc: Profile | None = None) -> None:
         self.codec, self.params, self.timing = codec, params, timing
         self.plan = plan
         self.T = T = params.T
@@ -111,6 +135,20 @@ class PlantStepper:
         self.rx_length = msg("V2V_Rx_0_1").length
         #: the frames this node reads (bus filters)
         self.listen = [*self.id_cmd, *self.id_status, self.id_done, *self.id_rx]
+        #: authentication: a verifier per follower's command, SEC_AccelCmd IDs -> i, the leader BSM's signer
+        self.verifiers: dict[int, Verifier] = {}
+        self.id_sec_cmd: dict[int, int] = {}
+        self.sign_bsm: tuple[int, Authenticator] | None = None
+        if secoc is not None and secoc.protects("ECU_AccelCmd"):
+            for i in range(1, n + 1):
+                self.id_sec_cmd[msg(f"SEC_AccelCmd_{i}").frame_id] = i
+                self.verifiers[i] = secoc.verifier(i, self._data_id(f"ECU_AccelCmd_{i}"))
+            self.listen += list(self.id_sec_cmd)
+        if secoc is not None and secoc.protects("V2V_BSM"):
+            self.sign_bsm = (msg("SEC_BSM_0").frame_id, secoc.authenticator(0, self._data_id("V2V_BSM_0")))
+        #: a command that came in step s and was not verified is rejected at the end of step s + carry
+        self.carry = 1 if timing.wall_clock else 0
+        self.mac_rejected_cmds = 0  # commands no authenticator verified
         self.rejected_cmds = 0  # commands that failed the E2E check
         self.stale_cmds = 0  # valid commands of an earlier step (e.g. an ECU catching up after a hang)
         self.crc_rejects = [0] * n  # per follower, this step
@@ -129,6 +167,11 @@ class PlantStepper:
         self.events = self.record.events
         self.monitor_frames: list[can.Message] = []
         self._reset_step()
+
+    def _data_id(self, name: str) -> int:
+        data_id = self.codec.e2e_data_id(name)
+        assert data_id is not None, f"{name} has no E2EDataID"
+        return data_id
 
     @property
     def k(self) -> int:
@@ -181,11 +224,19 @@ class PlantStepper:
             out.append((f"PLANT_Radar_{i}", enc(f"PLANT_Radar_{i}", {"Range": gap, "RangeRate": rate, "Valid": valid})))
             out.append((f"PLANT_Ego_{i}", enc(f"PLANT_Ego_{i}", {"Position": c.x[i], "Speed": c.v[i],
                                                                  "Accel": self.applied_before(i)})))
-        out.append(("V2V_BSM_0", enc("V2V_BSM_0", {"Position": c.x[0], "Accel": u0}, counter=k)))
+        bsm = enc("V2V_BSM_0", {"Position": c.x[0], "Accel": u0}, counter=k)
+        sign = self.sign_bsm
+        if sign is None:
+            out.append(("V2V_BSM_0", bsm))
         if plan:
             frames += [f for f in (plan.tx(name, k, f) for name, f in out) if f is not None]
         else:
             frames += [f for _, f in out]
+        if sign is not None:  # the fault plan drops before signing and corrupts after
+            sent = plan.send("V2V_BSM_0", k, bsm) if plan else bsm
+            if sent is not None:
+                frames.append(plan.wire("V2V_BSM_0", k, sent) if plan else sent)
+                frames.append(sec_frame(sign[0], sign[1], bytes(sent.data), k))
         frames.append(enc("SIM_Sync", {"Step": k}))
         return frames
 
@@ -201,7 +252,19 @@ class PlantStepper:
         try:
             if fid in self.id_cmd:
                 d = self.codec.decode(frame)
-                self.take_command(self.id_cmd[fid], float(d.signals["AccelCmd"]), bool(d.e2e_ok), d.counter)
+                i = self.id_cmd[fid]
+                if self.verifiers:  # it waits for its SEC_AccelCmd
+                    self.verifiers[i].authentic(bytes(frame.data), (i, float(d.signals["AccelCmd"]), bool(d.e2e_ok),
+                                                                    d.counter), self.core.k)
+                else:
+                    self.take_command(i, float(d.signals["AccelCmd"]), bool(d.e2e_ok), d.counter)
+            elif fid in self.id_sec_cmd:
+                data = bytes(frame.data)
+                if len(data) != SECOC_PDU_LENGTH:
+                    raise CodecError("SEC_AccelCmd: not the DBC's length")
+                got = self.verifiers[self.id_sec_cmd[fid]].cryptographic(data, self.core.k)
+                if got is not None:
+                    self.take_command(*got)
             elif fid in self.id_status:
                 self.take_status(self.id_status[fid], self.codec.decode(frame).signals)
             elif fid in self.id_rx:  # the channel delivered this link (a frame of the DBC's length)
@@ -318,6 +381,15 @@ class PlantStepper:
         k, c, plan, T, rec = self.core.k, self.core, self.plan, self.T, self.record
         rec.X[k] = c.x
         rec.V[k] = c.v
+        if self.verifiers:  # commands no authenticator verified by the end of their step: rejected
+            for i, ver in self.verifiers.items():
+                n = ver.end_step(k + 1 - self.carry)
+                if n:
+                    self.mac_rejected_cmds += n
+                    self.crc_rejects[i - 1] += n  # (PLANT_CmdMonitor.RejectedCmds)
+                    self.events.append({"t": round(k * T, 6), "step": k, "event": "mac_reject", "vehicle": i,
+                                        "message": f"ECU_AccelCmd_{i}", "frames": n})
+                    log.info("step %d: %d ECU_AccelCmd_%d without a valid authenticator", k, n, i)
         if self.timing.deadlines:  # a command missing now missed its deadline
             for i, ui in enumerate(self.u, start=1):
                 if ui is None and not (plan and plan.ecu_silent(i, k)):
@@ -382,4 +454,5 @@ class PlantStepper:
         """What ran so far (also when a run ends early)."""
         return self.record.recording(self.core.k, wall_time_s, events,
                                      {"crc_rejected_commands": self.rejected_cmds, "stale_commands": self.stale_cmds,
-                                      "command_conflicts": self.conflicts})
+                                      "command_conflicts": self.conflicts,
+                                      **({"mac_rejected_commands": self.mac_rejected_cmds} if self.verifiers else {})})

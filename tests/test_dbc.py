@@ -38,8 +38,9 @@ def test_committed_file_loads_strict_and_covers_32_followers(db):
             assert f"V2V_Rx_{i - 2}_{i}" in names
     assert {"SIM_Sync", "CHAN_Done", "SIM_Fault", "PLANT_CmdMonitor", "V2V_BSM_0"} <= names
     assert "V2V_Rx_-1_1" not in names
-    # 2 sync + SIM_Fault + PLANT_CmdMonitor + 4 per follower + (N + 1) BSMs + (2N - 1) forwards
-    assert len(db.messages) == 4 + 4 * N + (N + 1) + (2 * N - 1)
+    # 2 sync + SIM_Fault + PLANT_CmdMonitor + 4 per follower + (N + 1) BSMs + (2N - 1) forwards,
+    # and a SecOC cryptographic PDU of each command, BSM and forward
+    assert len(db.messages) == 4 + 4 * N + (N + 1) + (2 * N - 1) + N + (N + 1) + (2 * N - 1)
     assert [n.name for n in db.nodes] == ["PLANT", "CHANNEL"] + [f"ECU_{i}" for i in range(1, N + 1)]
 
 
@@ -75,7 +76,7 @@ def test_cli(tmp_path, capsys):
 def test_small_platoons_round_trip_strict(n):
     db = dbcgen.build_database(n)
     again = cantools.database.load_string(db.as_dbc_string(), database_format="dbc", strict=True)
-    assert len(again.messages) == 4 + 4 * n + (n + 1) + (2 * n - 1)
+    assert len(again.messages) == 4 + 4 * n + (n + 1) + (2 * n - 1) + n + (n + 1) + (2 * n - 1)
 
 
 def test_63_followers_fit_the_id_plan():
@@ -106,8 +107,12 @@ def test_ids_unique_standard_and_prioritised(db):
     order = [
         group(("SIM_Sync", "CHAN_Done", "SIM_Fault")),
         group(("ECU_AccelCmd_",)),
+        group(("SEC_AccelCmd_",)),
         group(("PLANT_Radar_", "PLANT_Ego_")),
-        group(("V2V_",)),
+        group(("V2V_BSM_",)),
+        group(("SEC_BSM_",)),
+        group(("V2V_Rx_",)),
+        group(("SEC_Rx_",)),
         group(("ECU_Status_", "PLANT_CmdMonitor")),
     ]
     assert sum(len(g) for g in order) == len(db.messages)
@@ -124,6 +129,9 @@ def test_ids_unique_standard_and_prioritised(db):
     ("V2V_Rx_0_1", 0x482), ("V2V_Rx_1_2", 0x484), ("V2V_Rx_0_2", 0x485),
     ("V2V_Rx_3_4", 0x488), ("V2V_Rx_2_4", 0x489), ("V2V_Rx_30_32", 0x4C1),
     ("ECU_Status_5", 0x605),
+    # SecOC cryptographic PDUs: 0x140 + i, 0x440 + j, 0x500 + 2*dst + (dst - src - 1)
+    ("SEC_AccelCmd_1", 0x141), ("SEC_AccelCmd_32", 0x160), ("SEC_BSM_0", 0x440), ("SEC_BSM_32", 0x460),
+    ("SEC_Rx_0_1", 0x502), ("SEC_Rx_0_2", 0x505), ("SEC_Rx_30_32", 0x541),
 ])
 def test_known_ids(db, name, frame_id):
     assert db.get_message_by_name(name).frame_id == frame_id
@@ -256,3 +264,30 @@ def test_e2e_attributes_round_trip(db):
     originated = [_msg_attr(m, "E2EDataID") for m in db.messages
                   if m.name.startswith(("ECU_AccelCmd_", "V2V_BSM_"))]
     assert len(originated) == len(set(originated)) == N + N + 1
+
+
+# ---- SecOC (bus/secoc.py) -----------------------------------------------
+
+
+def test_secoc_pdus_name_their_authentic_pdus(db):
+    """Every command, BSM and forward names its cryptographic PDU (SecOCProtected), and that PDU
+    names it back (SecOCAuthentic); 8 bytes: link, 16-bit freshness value, 40-bit MAC."""
+    by_name = {m.name: m for m in db.messages}
+    protected = [m for m in db.messages if m.name.startswith(("ECU_AccelCmd_", "V2V_BSM_", "V2V_Rx_"))]
+    assert len(protected) == N + (N + 1) + (2 * N - 1)
+    for m in protected:
+        sec = by_name[_msg_attr(m, "SecOCProtected")]
+        assert sec.name == m.name.replace("ECU_", "SEC_").replace("V2V_", "SEC_")
+        assert _msg_attr(sec, "SecOCAuthentic") == m.name
+        assert sec.length == 8 and sec.senders == m.senders
+        assert [(s.name, s.start, s.length) for s in sec.signals] == [
+            ("MessageLink", 0, 8), ("FreshnessValue", 8, 16), ("Authenticator", 24, 40)]
+        assert sec.signals[0].receivers == m.signals[0].receivers
+    assert sum(1 for m in db.messages if _msg_attr(m, "SecOCAuthentic")) == len(protected)
+
+
+def test_63_followers_fit_the_secoc_ranges():
+    db = dbcgen.build_database(63)
+    assert db.get_message_by_name("SEC_AccelCmd_63").frame_id == 0x17F
+    assert db.get_message_by_name("SEC_BSM_63").frame_id == 0x47F
+    assert db.get_message_by_name("SEC_Rx_61_63").frame_id == 0x57F

@@ -149,8 +149,9 @@ def test_filters_select_exactly_the_hand_listed_frames(args, codec):
 def test_vehicle_selection_by_name(codec):
     names = {m.frame_id: m.name for m in codec.db.messages}
     v2 = sorted(names[i] for i, e in select_messages(codec.db, vehicles=[2]))
-    assert v2 == ["ECU_AccelCmd_2", "ECU_Status_2", "PLANT_Ego_2", "PLANT_Radar_2", "V2V_BSM_2", "V2V_Rx_0_2",
-                  "V2V_Rx_1_2", "V2V_Rx_2_3", "V2V_Rx_2_4"]
+    assert v2 == ["ECU_AccelCmd_2", "ECU_Status_2", "PLANT_Ego_2", "PLANT_Radar_2",
+                  "SEC_AccelCmd_2", "SEC_BSM_2", "SEC_Rx_0_2", "SEC_Rx_1_2", "SEC_Rx_2_3", "SEC_Rx_2_4",  # (SecOC)
+                  "V2V_BSM_2", "V2V_Rx_0_2", "V2V_Rx_1_2", "V2V_Rx_2_3", "V2V_Rx_2_4"]
 
 
 def test_bad_filters_and_names(codec):
