@@ -18,8 +18,10 @@ With authentication (``security.enabled``) the fast path is unchanged: without a
 authentic PDU is followed by its cryptographic PDU, signed with the sender's key and the step as
 freshness value, so every one verifies; the receivers' state it skips (the last accepted
 freshness value) cannot change a later step in lockstep, where the window admits exactly the
-expected step, which is newer than any accepted before.  On the CAN medium the cryptographic
-PDUs are counted in the phases the fast path must fit (:meth:`Twin._fits`).
+expected step, which is newer than any accepted before; at a switch to the frame engine it is set
+where the fast path knows it (every command and each link delivered in the step before).  On the
+CAN medium the cryptographic PDUs are counted in the phases the fast path must fit
+(:meth:`Twin._fits`).
 
 Step k (DESIGN section 3), state k held by the plant:
   1. plant: radar/ego of state k, leader BSM with u0(k);
@@ -114,9 +116,12 @@ class Twin(FrameEngine):
             (c := med.node_state(name)).state == "active" and c.tec == 0 and c.rec == 0 for name in med.nodes)
 
     def _to_cores(self, k: int) -> None:
-        """Hand the V2V frames of fast step k-1 to the ECU cores, as the channel would have sent them."""
+        """Hand the V2V frames of fast step k-1 to the ECU cores, as the channel would have sent them
+        (authenticated: their verifiers accepted step k-1, as the plant's did every command of k-1)."""
         counter = counter_of(k - 1)
         self.channel.last_sync = k - 1  # the fast path ran the step clock up to k-1
+        for ver in self.stepper.verifiers.values():
+            ver.last = k - 1
         for i, core in self.ecus.items():
             core.last_step = k - 1
             for hop in (1, 2):
@@ -124,6 +129,8 @@ class Twin(FrameEngine):
                 if acc is not None:
                     core.deliver(hop, acc, counter, True, position=self.rxp[i][hop])
                     self.rx[i][hop] = None
+                    if core.verifiers:
+                        core.verifiers[hop].last = k - 1
 
     def _from_cores(self) -> None:
         """Take over the V2V frames the ECU cores received in the frame engine's last step."""

@@ -243,7 +243,7 @@ def test_scenario_keys_are_taken_checked_and_never_written(tmp_path):
     assert HEX not in dumped and HEX not in repr(sc) and HEX not in str(sc.model_dump())
     assert yaml.safe_load(dumped)["security"]["keys"] == {"ecu3": "<redacted>"}
     # a key file (YAML or JSON), relative to the scenario's folder
-    (tmp_path / "keys.json").write_text('{"plant": "%s", "ecu1": "%s"}' % (HEX.upper(), "ab" * 16))
+    (tmp_path / "keys.json").write_text(f'{{"plant": "{HEX.upper()}", "ecu1": "{"ab" * 16}"}}')
     sc = _parse({"enabled": True, "key_file": "keys.json"}, tmp_path)
     assert security_keys(sc)["ecu1"] == b"\xab" * 16 and security_keys(sc)["plant"] == bytes.fromhex(HEX)
     assert "ab" * 16 not in dump_scenario(sc)
@@ -334,8 +334,8 @@ def _sequence(codec: Codec, keys: dict[str, bytes]) -> list[can.Message]:
 
 def _dump(codec: Codec, frames: list[can.Message], keys: dict[str, bytes] | None) -> list[str]:
     out = io.StringIO()
-    sn = Sniffer(_Recorded(frames), out, decoder=Decoder(codec, keys),
-                 selected={(codec.message(n).frame_id, False) for n in (m.name for m in codec.db.messages) if n.startswith("SEC_")})
+    shown = {(m.frame_id, False) for m in codec.db.messages if m.name.startswith("SEC_")}
+    sn = Sniffer(_Recorded(frames), out, decoder=Decoder(codec, keys), selected=shown)
     sn.run(count=6, poll=0.0)
     return out.getvalue().splitlines()
 
@@ -351,9 +351,9 @@ def test_dump_decode_with_keys_says_mac_ok_or_fail(tmp_path):
                         ("SEC_AccelCmd_4", ["MAC", "FAIL"]), ("SEC_BSM_5", ["MAC", "FAIL"])]
     assert "FreshnessValue: 4464" in lines[0]  # 70000 mod 65536
     # before any SIM_Sync the high bits of the freshness value are unknown: step 70000 is MAC ?
-    assert _dump(codec, frames[1:], keys)[0].endswith("SEC_BSM_0(MessageLink: %d, FreshnessValue: 4464, "
-                                                      "Authenticator: %d) MAC ?" % (frames[1].data[0],
-                                                      int.from_bytes(frames[2].data[3:], "little")))
+    mac = int.from_bytes(frames[2].data[3:], "little")
+    assert _dump(codec, frames[1:], keys)[0].endswith(
+        f"SEC_BSM_0(MessageLink: {frames[1].data[0]}, FreshnessValue: 4464, Authenticator: {mac}) MAC ?")
     # without keys, or without the sender's key: MAC ?
     assert all(line.endswith("MAC ?") for line in _dump(codec, frames, None))
     partial = _dump(codec, frames, {"ecu2": keys["ecu2"]})

@@ -157,7 +157,9 @@ def test_up_lockstep_equals_the_twin_with_authentication(tmp_path, no_orphans):
         return [e for e in map(json.loads, (folder / "events.jsonl").read_text().splitlines()) if "t_wall" not in e]
 
     got = events(tmp_path / "up")
-    key = (lambda e: json.dumps(e, sort_keys=True))  # (ECUs' statuses race: events of a step in any order)
+    def key(e: dict) -> str:  # (the ECUs' statuses race: the events of a step come in any order)
+        return json.dumps(e, sort_keys=True)
+
     assert sorted(map(key, got)) == sorted(map(key, events(tmp_path / "twin")))
     assert [e["step"] for e in got if e["event"] == "mac_reject"] == list(range(40, 45))
     up_summary = json.loads((tmp_path / "up" / "summary.json").read_text())
@@ -165,6 +167,9 @@ def test_up_lockstep_equals_the_twin_with_authentication(tmp_path, no_orphans):
     assert up_summary["security"] == twin_summary["security"] == {
         "profile": "cmac40-fv16", "messages": ["ECU_AccelCmd", "V2V_BSM"], "window_steps": 0,
         "mac_rejected_commands": 5, "mac_rejected_v2v": {"ecu3": 4, "ecu4": 4}}
+    # the bus statistics name the SEC frames: one per step each (corrupted or not), 200 steps
+    ids = {i["name"]: i["frames"] for ch in up_summary["bus"]["channels"].values() for i in ch["ids"]}
+    assert ids["SEC_AccelCmd_3"] == ids["SEC_BSM_0"] == ids["SEC_BSM_9"] == ids["SEC_Rx_2_3"] == 200
     for folder in (tmp_path / "up", tmp_path / "twin"):
         for path in folder.iterdir():
             if path.is_file() and path.suffix in (".json", ".jsonl", ".yaml", ".csv", ".log"):
