@@ -71,7 +71,7 @@ def run_ecu(sc: Scenario, vehicle: int, spec: BusSpec, codec: Codec, report: Rep
             control: Control | None = None, injected: Injected = ()) -> int:
     timing, plan = params.timing(sc), plan_for(sc, injected)
     core = EcuCore(codec, params.controller(sc), vehicle, timing, params.ecu_failsafe(sc), plan,
-                   steps=params.steps(sc))
+                   steps=params.steps(sc), secoc=params.security(sc))
     return serve(spec, core, timing, report, f"ecu{vehicle}", control, plan,
                  medium=params.node_medium(sc, codec, medium_node(f"ecu{vehicle}")))
 
@@ -85,7 +85,7 @@ def run_channel(sc: Scenario, spec: BusSpec, codec: Codec, report: Report = prin
     else:
         outside = []
     core = ChannelCore(codec, params.channel(sc), sc.platoon.followers, plan, timing, steps=params.steps(sc),
-                       outside=outside)
+                       outside=outside, secoc=params.security(sc))
     return serve(spec, core, timing, report, "channel", control, plan, deadline_s=deadline_s,
                  medium=params.node_medium(sc, codec, medium_node("channel")))
 
@@ -242,7 +242,7 @@ def run_plant(sc: Scenario, spec: BusSpec, codec: Codec, folder: Path, report: R
     timing, plan = params.timing(sc), plan_for(sc, injected)
     if timing.wall_clock and sc.bus.medium == "can":  # the step clock just below the hub's medium
         realtime_priority("plant", PLANT_PRIORITY)
-    stepper = PlantStepper(codec, params.plant_params(sc), plan, timing, external.vehicles(sc))
+    stepper = PlantStepper(codec, params.plant_params(sc), plan, timing, params.security(sc), external.vehicles(sc))
     mp = params.medium(sc, codec)
     ph = None if mp is None else params.phases(sc, mp)
     outside = Outside(tuple(external.vehicles(sc)), "channel" in sc.external.nodes, sc.external.answer_timeout_s)

@@ -42,7 +42,7 @@ def _cmd(i, k, u=0.5, counter=None):
 
 
 def _stepper(sc):
-    return PlantStepper(CODEC, params.plant_params(sc), None, params.timing(sc), [int(n[3:]) for n in
+    return PlantStepper(CODEC, params.plant_params(sc), None, params.timing(sc), outside=[int(n[3:]) for n in
                                                                                     sc.external.nodes])
 
 
