@@ -107,6 +107,9 @@ class AttackConfig:
     channel: str = "vcan0"
     #: bit times per step on the CAN medium in lockstep (bus_off_attack, dos_flood counts); None: none
     period: int | None = None
+    #: the message families the run authenticates (bus.secoc: ``ECU_AccelCmd``, ``V2V_BSM``, whose
+    #: forwards V2V_Rx it covers); the attacker forges or replays a SEC frame only for those
+    protected: frozenset[str] = frozenset()
 
 
 @dataclass
@@ -144,11 +147,13 @@ class Attacker:
                 self._victims.setdefault(fid, []).append(spec)
                 continue
             sec_id, sec_length = None, 8
-            try:
-                sec = codec.message(sec_name(spec.message))
-                sec_id, sec_length = sec.frame_id, sec.length
-            except UnknownMessage:
-                pass
+            base = base_name(spec.message)
+            if base in cfg.protected or base == "V2V_Rx" and "V2V_BSM" in cfg.protected:
+                try:
+                    sec = codec.message(sec_name(spec.message))
+                    sec_id, sec_length = sec.frame_id, sec.length
+                except UnknownMessage:
+                    pass
             t = _Target(spec, fid, FORGEABLE.get(base_name(spec.message), AFTER), plant_sent(spec.message),
                         sec_id, sec_length)
             self._by_id.setdefault(fid, []).append(t)

@@ -132,7 +132,8 @@ class FrameEngine:
         mp = params.medium(self.sc, self.codec)
         period = None if mp is None else params.phases(self.sc, mp).period
         old = self.attacker
-        self.attacker = Attacker(attack.AttackConfig(self.codec, specs, self.sc.seed, period=period))
+        self.attacker = Attacker(attack.AttackConfig(self.codec, specs, self.sc.seed, period=period,
+                                                     protected=params.protected(self.sc)))
         if old is not None:
             self.attacker.adopt(old)
 

@@ -198,7 +198,12 @@ def hub_attack(sc: Scenario, codec: Codec, plan: FaultPlan) -> AttackConfig | No
     mp = medium(sc, codec)
     period = phases(sc, mp).period if mp is not None and sc.timing.mode == "lockstep" else None
     return AttackConfig(codec=codec, specs=specs, seed=sc.seed, channel=sc.bus.channel or DEFAULT_CHANNEL,
-                        period=period)
+                        period=period, protected=protected(sc))
+
+
+def protected(sc: Scenario) -> frozenset[str]:
+    """The message families the run authenticates (none with security off)."""
+    return frozenset(sc.security.messages) if sc.security.enabled else frozenset()
 
 
 def node_medium(sc: Scenario, codec: Codec, name: str) -> tuple[str, int, int | None] | None:

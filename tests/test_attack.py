@@ -31,7 +31,7 @@ def _codec(sec: bool = False) -> Codec:
     """The protocol for 3 followers; with ``sec`` a SecOC cryptographic PDU SEC_AccelCmd_3 at 0x143
     (issue 14's ID plan: 0x140 + i, 8 bytes) as the authentication will add it."""
     db = build_database(3)
-    if sec:
+    if sec and "SEC_AccelCmd_3" not in [m.name for m in db.messages]:
         db.messages.append(Message(frame_id=0x143, name="SEC_AccelCmd_3", length=8, senders=["ECU_3"],
                                    signals=[Signal("Raw", 0, 64)]))
         db.refresh()
@@ -53,8 +53,11 @@ def _cmd_bytes(k: int, accel: float, data_id: int = 3) -> bytes:
     return bytes([_p02(b"\0" + body, data_id)]) + body
 
 
-def _attacker(codec: Codec, *specs: AttackSpec, period: int | None = None) -> Attacker:
-    return Attacker(AttackConfig(codec, specs, seed=7, period=period))
+def _attacker(codec: Codec, *specs: AttackSpec, period: int | None = None, protected=frozenset()) -> Attacker:
+    return Attacker(AttackConfig(codec, specs, seed=7, period=period, protected=frozenset(protected)))
+
+
+SECURED = {"ECU_AccelCmd"}  # the run authenticates the commands: the attacker forges their SEC frames
 
 
 # ---- the core ------------------------------------------------------------------------------
@@ -127,7 +130,7 @@ def test_nothing_is_sent_outside_the_window():
 
 def test_a_replay_resends_the_bytes_of_n_steps_earlier_with_their_sec_frame():
     codec = _codec(sec=True)
-    att = _attacker(codec, AttackSpec(0, "replay", "ECU_AccelCmd_3", 20, 24, steps_back=16))
+    att = _attacker(codec, AttackSpec(0, "replay", "ECU_AccelCmd_3", 20, 24, steps_back=16), protected=SECURED)
     real, sec = {}, {}
     for k in range(0, 24):
         out = att.see(_sync(codec, k))
@@ -156,15 +159,17 @@ def test_a_replay_of_fewer_steps_than_the_counter_cycle_carries_a_stale_counter(
 def test_a_forged_sec_frame_links_the_forgery_and_carries_the_step_and_a_seeded_mac():
     codec = _codec(sec=True)
     spec = AttackSpec(0, "spoof", "ECU_AccelCmd_3", 0, None, values=(("AccelCmd", 1.0),))
-    a, b = _attacker(codec, spec), _attacker(codec, spec)
+    a, b = _attacker(codec, spec, protected=SECURED), _attacker(codec, spec, protected=SECURED)
     out = a.see(_sync(codec, 300))
     assert [f.arbitration_id for f in out] == [0x103, 0x143]
     sec = bytes(out[1].data)
     assert sec[0] == out[0].data[0] and sec[1:3] == (300).to_bytes(2, "little") and len(sec) == 8
     assert [bytes(f.data) for f in b.see(_sync(codec, 300))] == [bytes(f.data) for f in out]  # seeded
     quiet = _attacker(codec, AttackSpec(0, "spoof", "ECU_AccelCmd_3", 0, None, values=(("AccelCmd", 1.0),),
-                                        sec_frame=False))
+                                        sec_frame=False), protected=SECURED)
     assert [f.arbitration_id for f in quiet.see(_sync(codec, 300))] == [0x103]
+    # a run without authentication: no SEC frame, though the DBC defines one
+    assert [f.arbitration_id for f in _attacker(codec, spec).see(_sync(codec, 300))] == [0x103]
 
 
 def test_the_bus_off_attack_destroys_every_attempt_of_the_victim_in_its_window():
