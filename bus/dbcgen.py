@@ -268,6 +268,8 @@ def build_database(followers: int = DEFAULT_FOLLOWERS) -> Database:
             _sig("EgoHold", 57, 1, receivers=["PLANT"], comment="No fresh ego frame: speed dead-reckoned"),
             _sig("Transfer", 58, 1, receivers=["PLANT"],
                  comment="Bumpless transfer: command ramps from the applied acceleration"),
+            _sig("Distrust", 59, 1, receivers=["PLANT"],
+                 comment="Misbehaviour detection: i-1's BSMs disagree with the radar, its link counts as down"),
         ], f"Status of follower {i}"))
     messages.append(_message(ID_CMD_MONITOR, "PLANT_CmdMonitor", 8, "PLANT", [
         _sig("Vehicle", 0, 8, receivers=[]),

@@ -124,10 +124,13 @@ MODE_CHOICES = {m.value: m.name for m in Mode} | {FAULT: "FAULT"}
 #: names of every recorded mode value (trajectory.csv, events, figures)
 MODE_NAMES = MODE_CHOICES | {NO_STATUS: "NONE", LEADER_MODE: "LEADER"}
 
-#: ECU_Status flag bits, as the plant records them (signal names RadarHold, EgoHold, Transfer)
-RADAR_HOLD, EGO_HOLD, TRANSFER = 1, 2, 4
-FLAG_SIGNALS = ((RADAR_HOLD, "RadarHold"), (EGO_HOLD, "EgoHold"), (TRANSFER, "Transfer"))
-FLAG_NAMES = ((RADAR_HOLD, "radar_hold"), (EGO_HOLD, "ego_hold"), (TRANSFER, "transfer"))
+#: ECU_Status flag bits, as the plant records them (signal names RadarHold, EgoHold, Transfer,
+#: Distrust: the misbehaviour detector distrusts the predecessor, ecu.misbehaviour)
+RADAR_HOLD, EGO_HOLD, TRANSFER, DISTRUST = 1, 2, 4, 8
+FLAG_SIGNALS = ((RADAR_HOLD, "RadarHold"), (EGO_HOLD, "EgoHold"), (TRANSFER, "Transfer"), (DISTRUST, "Distrust"))
+#: each flag's events when it is set and cleared
+FLAG_EVENTS = ((RADAR_HOLD, "radar_hold_on", "radar_hold_off"), (EGO_HOLD, "ego_hold_on", "ego_hold_off"),
+               (TRANSFER, "transfer_on", "transfer_off"), (DISTRUST, "v2v_distrust", "v2v_trust"))
 
 #: PLANT_CmdMonitor State values
 MONITOR_OK, MONITOR_HOLD, MONITOR_DECEL = 0, 1, 2

@@ -32,6 +32,7 @@ from bus.secoc import Authenticator, Profile, Verifier, sec_frame
 from bus.timing import Lockstep, Timing
 from ecu.controller import ControllerParams
 from ecu.logic import EcuLogic, FailSafeParams
+from ecu.misbehaviour import DetectorParams, MisbehaviourDetector
 from ecu.plugin import V2V, PluginSpec
 
 log = logging.getLogger(__name__)
@@ -72,11 +73,13 @@ class EcuCore(FrameCore):
 
     def __init__(self, codec: Codec, params: ControllerParams | PluginSpec, vehicle: int, timing: Timing = LOCKSTEP,
                  failsafe: FailSafeParams = DEFAULT_FAILSAFE, plan: EcuFaults | None = None,
-                 steps: int | None = None, secoc: Profile | None = None) -> None:
+                 steps: int | None = None, secoc: Profile | None = None,
+                 detector: DetectorParams | None = None) -> None:
         """``timing`` says which V2V frames are fresh and which SIM_Sync is the next; ``plan``: the
         run's fault plan (frame faults on this ECU's frames); ``steps``: the run's length (an
         end-of-run SIM_Sync counts only after step steps-1; None: whenever it comes); ``secoc``:
-        the run's authentication (None: off)."""
+        the run's authentication (None: off); ``detector``: the misbehaviour detection of its
+        predecessor's BSMs (ecu.misbehaviour; None: off)."""
         super().__init__()
         self.codec = codec
         self.vehicle = i = vehicle
@@ -119,6 +122,8 @@ class EcuCore(FrameCore):
         #: a frame that came while it is at step s and was not verified is rejected at step s + 1 + carry
         self.carry = 1 if timing.wall_clock else 0
         self.mac_rejected = 0  # V2V frames never authenticated (also in rejected and refused)
+        #: the check of i-1's BSMs against the own radar; while it distrusts i-1 that link counts as down
+        self.detector = None if detector is None else MisbehaviourDetector(detector)
         self.radar: dict | None = None
         self.ego: dict | None = None
         self.rx: dict[int, _Rx] = {}
@@ -245,12 +250,21 @@ class EcuCore(FrameCore):
                     self.mac_rejected += n
                     self.refused[REFUSED_MAC] = self.refused.get(REFUSED_MAC, 0) + n
         r1, r2 = self._v2v(1, k), self._v2v(2, k)
+        r, ego = self.radar, self.ego
+        distrust = False
+        if self.detector is not None:
+            valid = r is not None and r["Valid"]
+            verdict = self.detector.observe(
+                k, (r["Range"], r["RangeRate"]) if r is not None and valid else None,
+                None if ego is None else ego["Position"], None if ego is None else ego["Accel"],
+                None if r1 is None else (r1.position, r1.accel))
+            if not verdict.trusted:
+                distrust, r1 = True, None  # its link counts as down (DIFT switches)
         a1 = None if r1 is None else r1.accel
         a2 = None if r2 is None else r2.accel
         v2v = None
         if self.frames:
             v2v = self._frames({hop: rx for hop, rx in ((1, r1), (2, r2)) if rx is not None})
-        r, ego = self.radar, self.ego
         self.radar = self.ego = None  # each step needs its own sensor frames
         out = self.logic.step(k, None if r is None else (r["Range"], r["RangeRate"], r["Valid"]),
                               None if ego is None else (ego["Position"], ego["Speed"], ego["Accel"]), a1, a2, v2v)
@@ -264,7 +278,7 @@ class EcuCore(FrameCore):
             enc(status, {"Mode": out.mode, "Alpha": out.alpha, "Beta": out.beta, "SpacingError": out.e,
                          "RejectedFrames": min(self.rejected, 255), "Step": k & STEP_LOW_MASK,
                          "RadarHold": int(bool(f & RADAR_HOLD)), "EgoHold": int(bool(f & EGO_HOLD)),
-                         "Transfer": int(bool(f & TRANSFER))}, counter=k),
+                         "Transfer": int(bool(f & TRANSFER)), "Distrust": int(distrust)}, counter=k),
         ]
         self.rejected = 0
         self.last_step = k

@@ -63,6 +63,7 @@ class FrameEngine:
         self.timing = params.timing(sc)
         self.ctrl, self.failsafe = params.controller(sc), params.ecu_failsafe(sc)
         self.secoc = params.security(sc)
+        self.detector = params.detector(sc)
         self.stepper = PlantStepper(codec, params.plant_params(sc), self.plan, self.timing, self.secoc)
         self.channel = ChannelCore(codec, params.channel(sc), n, self.plan, self.timing, steps=self.stepper.steps,
                                    secoc=self.secoc)
@@ -92,7 +93,7 @@ class FrameEngine:
 
     def new_ecu(self, i: int) -> EcuCore:
         return EcuCore(self.codec, self.ctrl, i, self.timing, self.failsafe, self.plan, steps=self.stepper.steps,
-                       secoc=self.secoc)
+                       secoc=self.secoc, detector=self.detector)
 
     def _route(self) -> None:
         """Which nodes read each ID (the filters each node sets on its bus)."""

@@ -30,6 +30,7 @@ from bus.stats import dbc_bitrate
 from bus.timing import BusLockstep, Lockstep, Realtime, Timing
 from ecu.controller import ControllerParams, Mode
 from ecu.logic import FailSafeParams
+from ecu.misbehaviour import DetectorParams
 from ecu.plugin import PluginSpec
 from ecusim import controllers
 from ecusim.faults import FaultPlan, medium_node
@@ -131,6 +132,16 @@ def timing(sc: Scenario) -> Timing:
     if sc.bus.medium == "can":
         return BusLockstep(period_s=sc.dt)
     return Lockstep()
+
+
+def detector(sc: Scenario) -> DetectorParams | None:
+    """Each ECU's misbehaviour detector (ecu.misbehaviour), None when it is off."""
+    m = sc.security.misbehaviour
+    if not m.enabled:
+        return None
+    return DetectorParams(T=sc.dt, vehicle_length=sc.platoon.vehicle_length, window=m.window,
+                          position_tol_m=m.position_tol_m, accel_tol_mps2=m.accel_tol_mps2,
+                          recover_steps=m.recover_steps)
 
 
 def security(sc: Scenario) -> Profile | None:

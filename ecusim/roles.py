@@ -71,7 +71,7 @@ def run_ecu(sc: Scenario, vehicle: int, spec: BusSpec, codec: Codec, report: Rep
             control: Control | None = None, injected: Injected = ()) -> int:
     timing, plan = params.timing(sc), plan_for(sc, injected)
     core = EcuCore(codec, params.controller(sc), vehicle, timing, params.ecu_failsafe(sc), plan,
-                   steps=params.steps(sc), secoc=params.security(sc))
+                   steps=params.steps(sc), secoc=params.security(sc), detector=params.detector(sc))
     return serve(spec, core, timing, report, f"ecu{vehicle}", control, plan,
                  medium=params.node_medium(sc, codec, medium_node(f"ecu{vehicle}")))
 

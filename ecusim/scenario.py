@@ -696,6 +696,18 @@ class TimingConfig(_Strict):
     speedup: Annotated[float, _fin(hi=MAX_SPEEDUP, gt=0)] = 1.0
 
 
+class MisbehaviourConfig(_Strict):
+    """Misbehaviour detection (ecu.misbehaviour): each ECU checks its predecessor's BSMs against its
+    own radar and counts the link as down while they disagree. Off by default; the thresholds
+    give no false alarm in the fault-free NGSIM runs (docs/security.md)."""
+
+    enabled: bool = False
+    window: Annotated[int, Field(ge=1, le=1000)] = 10  # steps of the acceleration residual's mean
+    position_tol_m: Annotated[float, _fin(hi=100.0, gt=0)] = 1.0
+    accel_tol_mps2: Annotated[float, _fin(hi=20.0, gt=0)] = 0.5
+    recover_steps: Annotated[int, Field(ge=1, le=100000)] = 20  # consistent steps before trust returns
+
+
 class SecurityConfig(_Strict):
     """SecOC-style authentication (bus.secoc, AUTOSAR SecOC with a split cryptographic PDU): off by
     default.  ``messages``: the protected ones (V2V_BSM includes its forwards V2V_Rx).  One AES-128
@@ -713,6 +725,8 @@ class SecurityConfig(_Strict):
         | None = None
     key_file: Path | None = None
     window_steps: Annotated[int, Field(ge=0, le=MAX_WINDOW_STEPS)] = 2
+    #: the plausibility check of insiders' BSMs (independent of ``enabled``: an insider signs its lies)
+    misbehaviour: MisbehaviourConfig = MisbehaviourConfig()
 
     _path = field_validator("key_file")(_check_path)
 

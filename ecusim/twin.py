@@ -73,6 +73,8 @@ class Twin(FrameEngine):
         self.fits = self.medium is None or self._fits()
 
     def _fault_free(self, k: int) -> bool:
+        if self.detector is not None:  # the misbehaviour detector reads the frames: the frame engine
+            return False
         plan = self.plan
         if plan and (plan.on(k) or (k > 0 and plan.on(k - 1)) or plan.watching(k)):
             return False

@@ -366,7 +366,7 @@ class PlantStepper:
             rec.M[k, i] = s["Mode"]
             rec.AL[k, i] = s["Alpha"]
             rec.BE[k, i] = s["Beta"]
-            rec.F[k, i] = s["RadarHold"] | s["EgoHold"] << 1 | s["Transfer"] << 2
+            rec.F[k, i] = s["RadarHold"] | s["EgoHold"] << 1 | s["Transfer"] << 2 | s["Distrust"] << 3
             self.status_seen += 1
             if s["RejectedFrames"]:  # V2V frames the ECU rejected (E2E or freshness)
                 self.events.append({"t": round(k * self.T, 6), "step": k, "event": "v2v_rejected",

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bus.protocol import FLAG_NAMES, LEADER_MODE, MODE_NAMES
+from bus.protocol import FLAG_EVENTS, LEADER_MODE, MODE_NAMES
 
 
 @dataclass
@@ -78,17 +78,17 @@ def mode_switch_events(mode: np.ndarray, T: float) -> list[dict]:
 
 
 def flag_events(flags: np.ndarray | None, T: float) -> list[dict]:
-    """``radar_hold_on`` / ``..._off`` (and ego_hold, transfer) events from the ECU status flags."""
+    """``radar_hold_on`` / ``..._off`` (and ego_hold, transfer; ``v2v_distrust`` / ``v2v_trust``)
+    events from the ECU status flags."""
     if flags is None or not flags[:, 1:].any():
         return []
     f = flags[:, 1:].astype(np.int16)
     prev = np.vstack([np.zeros((1, f.shape[1]), dtype=np.int16), f[:-1]])
     events = []
     for k, j in zip(*np.nonzero(f != prev), strict=True):
-        for bit, name in FLAG_NAMES:
+        for bit, on, off in FLAG_EVENTS:
             now = f[k, j] & bit
             if (prev[k, j] & bit) != now:
-                phase = "on" if now else "off"
-                events.append({"t": round(int(k) * T, 6), "step": int(k), "event": f"{name}_{phase}",
+                events.append({"t": round(int(k) * T, 6), "step": int(k), "event": on if now else off,
                                "vehicle": int(j) + 1})
     return events

@@ -207,7 +207,7 @@ def test_message_signal_sets(db):
     assert names("ECU_AccelCmd_9") == {"CRC", "Counter", "AccelCmd"}
     assert names("V2V_BSM_9") == names("V2V_Rx_8_9") == {"CRC", "Counter", "Position", "Accel"}
     assert names("ECU_Status_9") == {"Mode", "Alpha", "Beta", "Counter", "SpacingError", "RejectedFrames", "Step",
-                                     "RadarHold", "EgoHold", "Transfer"}
+                                     "RadarHold", "EgoHold", "Transfer", "Distrust"}
     assert names("SIM_Fault") == {"Index", "Kind", "Phase", "Target", "Step"}
     assert names("PLANT_CmdMonitor") == {"Vehicle", "State", "MissingSteps", "RejectedCmds", "Applied", "Step"}
 

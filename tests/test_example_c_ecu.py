@@ -141,7 +141,7 @@ def expected_answers(db, k: int, position: float, u: float, mode: int, e: float,
     m = db.get_message_by_name(f"ECU_Status_{VEHICLE}")
     out.append((m.frame_id, m.encode({"Mode": mode, "Alpha": 0, "Beta": 0, "Counter": k % 16, "SpacingError": e,
                                       "RejectedFrames": 0, "Step": k & 0xFFFF, "RadarHold": radar_hold,
-                                      "EgoHold": 0, "Transfer": 0}, strict=True)))
+                                      "EgoHold": 0, "Transfer": 0, "Distrust": 0}, strict=True)))
     return out
 
 

@@ -100,7 +100,8 @@ def test_example_frames_equal_the_codecs():
             "ECU_Status_3": {"Mode": rng.choice([0, 1, 2, 3, 7]), "Alpha": rng.randrange(2), "Beta": rng.randrange(2),
                              "SpacingError": rng.uniform(-500, 500) if big else rng.uniform(-5, 5),
                              "RejectedFrames": rng.randrange(256), "Step": k & 0xFFFF,
-                             "RadarHold": rng.randrange(2), "EgoHold": rng.randrange(2), "Transfer": rng.randrange(2)},
+                             "RadarHold": rng.randrange(2), "EgoHold": rng.randrange(2), "Transfer": rng.randrange(2),
+                             "Distrust": rng.randrange(2)},
         }
         for name, vals in values.items():
             assert bytes(frames.encode(name, vals, k).data) == bytes(codec.encode(name, vals, counter=k).data), name

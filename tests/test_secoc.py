@@ -276,19 +276,11 @@ def test_a_bad_key_is_one_scenario_error_line_without_the_key(tmp_path, security
 
 
 def test_an_unreadable_key_file_is_one_line(tmp_path):
-    path = tmp_path / "k.yaml"
-    path.write_text(f"ecu1: {HEX}\n")
-    path.chmod(0)
-    try:
-        if path.open("rb").readable():  # (root reads anything)
-            pytest.skip("this user can read a mode-0 file")
-    except PermissionError:
-        pass
-    try:
-        with pytest.raises(ScenarioError, match="cannot read security.key_file"):
-            _parse({"enabled": True, "key_file": "k.yaml"}, tmp_path)
-    finally:
-        path.chmod(0o600)
+    # a folder where the key file should be: unreadable for any user, root included
+    (tmp_path / "k.yaml").mkdir()
+    with pytest.raises(ScenarioError, match="security.key_file") as exc:
+        _parse({"enabled": True, "key_file": "k.yaml"}, tmp_path)
+    assert "\n" not in str(exc.value) and "Traceback" not in str(exc.value)
 
 
 # ---- the sniffer: MAC ok / MAC FAIL / MAC ? ------------------------------------------------

@@ -416,7 +416,7 @@ class Ecu:
             enc(status, {"Mode": self.f.mode_value[out.mode], "Alpha": out.alpha, "Beta": out.beta,
                          "SpacingError": out.e, "RejectedFrames": min(self.rejected, 255), "Step": k & STEP_LOW_MASK,
                          "RadarHold": int(bool(fl & RADAR_HOLD)), "EgoHold": int(bool(fl & EGO_HOLD)),
-                         "Transfer": int(bool(fl & TRANSFER))}, k),
+                         "Transfer": int(bool(fl & TRANSFER)), "Distrust": 0}, k),  # (no misbehaviour detection)
         ]
         self.rejected = 0
         self.last_step = k
