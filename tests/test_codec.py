@@ -78,7 +78,7 @@ def test_bsm_known_payload(codec):
 
 def test_status_not_protected(codec):
     msg = codec.encode("ECU_Status_2", {"Mode": "ACC", "Alpha": 0, "Beta": 1, "SpacingError": -1.234,
-                                         "RejectedFrames": 3, "Step": 7, "RadarHold": 0, "EgoHold": 1, "Transfer": 0}, counter=17)
+                                         "RejectedFrames": 3, "Step": 7, "RadarHold": 0, "EgoHold": 1, "Transfer": 0, "Distrust": 0}, counter=17)
     d = codec.decode(msg)
     assert d.e2e_ok is None and d.counter == 1
     assert d.signals["Mode"] == 3 and d.signals["SpacingError"] == pytest.approx(-1.23)

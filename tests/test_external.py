@@ -136,7 +136,7 @@ def _answers(codec, stepper, vehicles, k=0):
         stepper.handle(codec.encode(f"ECU_AccelCmd_{i}", {"AccelCmd": 0.5}, counter=k))
         stepper.handle(codec.encode(f"ECU_Status_{i}", {"Mode": 0, "Alpha": 1, "Beta": 1, "SpacingError": 0,
                                                         "RejectedFrames": 0, "Step": k, "RadarHold": 0,
-                                                        "EgoHold": 0, "Transfer": 0}, counter=k))
+                                                        "EgoHold": 0, "Transfer": 0, "Distrust": 0}, counter=k))
 
 
 def test_a_step_closes_without_an_outside_node_once_its_answer_time_is_over():

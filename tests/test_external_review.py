@@ -34,7 +34,7 @@ CODEC = Codec.load(DBC)
 
 def _status(i, k):
     return CODEC.encode(f"ECU_Status_{i}", {"Mode": 0, "Alpha": 1, "Beta": 1, "SpacingError": 0, "RejectedFrames": 0,
-                                            "Step": k, "RadarHold": 0, "EgoHold": 0, "Transfer": 0}, counter=k)
+                                            "Step": k, "RadarHold": 0, "EgoHold": 0, "Transfer": 0, "Distrust": 0}, counter=k)
 
 
 def _cmd(i, k, u=0.5, counter=None):

@@ -97,7 +97,7 @@ def test_status_with_a_mode_the_dbc_does_not_have_is_refused():
     _, _, plant = _cores()
     plant.begin()
     f = CODEC.encode("ECU_Status_2", {"Mode": 5, "Alpha": 1, "Beta": 1, "SpacingError": 0.0, "RejectedFrames": 0,
-                                      "Step": 0, "RadarHold": 0, "EgoHold": 0, "Transfer": 0}, counter=0)
+                                      "Step": 0, "RadarHold": 0, "EgoHold": 0, "Transfer": 0, "Distrust": 0}, counter=0)
     plant.handle(f)
     assert plant.refused == {"value": 1} and plant.status_seen == 0
     assert [e["event"] for e in plant.events] == ["frame_refused"]

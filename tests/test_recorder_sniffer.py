@@ -175,9 +175,9 @@ def test_decoder_values_units_choices_and_e2e(codec):
     assert dec.describe(bad).endswith(" E2E FAIL")
     st = codec.encode("ECU_Status_2", {"Mode": "CACC3", "Alpha": 1, "Beta": 0, "SpacingError": -0.37,
                                        "RejectedFrames": 2, "Step": 41, "RadarHold": 1, "EgoHold": 0,
-                                       "Transfer": 0}, counter=9)
+                                       "Transfer": 0, "Distrust": 0}, counter=9)
     assert dec.describe(st) == (":: ECU_Status_2(Mode: CACC3, Alpha: 1, Beta: 0, Counter: 9, SpacingError: -0.37 m, "
-                                "RejectedFrames: 2, Step: 41, RadarHold: 1, EgoHold: 0, Transfer: 0)")
+                                "RejectedFrames: 2, Step: 41, RadarHold: 1, EgoHold: 0, Transfer: 0, Distrust: 0)")
     assert dec.describe(std(0x7FF, b"\x00")) == ":: unknown frame ID"
     assert "expected 4 data bytes, got 2" in dec.describe(std(0x101, b"\x00\x00"))
 
@@ -376,7 +376,7 @@ def test_record_dump_and_decode_over_the_hub(hub, procs, tmp_path, codec):
         codec.encode("ECU_AccelCmd_1", {"AccelCmd": -1.25}, counter=3),
         codec.encode("V2V_BSM_3", {"Position": 123.45, "Accel": 0.5}, counter=7),
         codec.encode("ECU_Status_2", {"Mode": "CACC2", "Alpha": 1, "Beta": 0, "SpacingError": 0.42,
-                                      "RejectedFrames": 0, "Step": 7, "RadarHold": 0, "EgoHold": 0, "Transfer": 0}, counter=1),
+                                      "RejectedFrames": 0, "Step": 7, "RadarHold": 0, "EgoHold": 0, "Transfer": 0, "Distrust": 0}, counter=1),
         codec.encode("PLANT_Ego_4", {"Position": -5.5, "Speed": 11.63, "Accel": -0.004}),
         std(0x482, bytes(8)),  # V2V_Rx_0_1 with a wrong CRC
         ext(0x12345678, b"\x01\x02"),
@@ -421,7 +421,7 @@ def test_record_dump_and_decode_over_the_hub(hub, procs, tmp_path, codec):
         "  :: ECU_AccelCmd_1(Counter: 3, AccelCmd: -1.250 m/s^2) E2E ok"
     assert d[1].endswith(":: V2V_BSM_3(Counter: 7, Position: 123.45 m, Accel: 0.500 m/s^2) E2E ok")
     assert d[2].endswith(":: ECU_Status_2(Mode: CACC2, Alpha: 1, Beta: 0, Counter: 1, SpacingError: 0.42 m, "
-                         "RejectedFrames: 0, Step: 7, RadarHold: 0, EgoHold: 0, Transfer: 0)")
+                         "RejectedFrames: 0, Step: 7, RadarHold: 0, EgoHold: 0, Transfer: 0, Distrust: 0)")
     assert d[3].endswith(":: PLANT_Ego_4(Position: -5.50 m, Speed: 11.63 m/s, Accel: -0.004 m/s^2)")
     assert d[4].endswith(":: V2V_Rx_0_1(Counter: 0, Position: 0.00 m, Accel: 0.000 m/s^2) E2E FAIL")
     assert d[5] == "  vcan0  12345678   [2]  01 02  :: unknown frame ID"
