@@ -198,13 +198,13 @@ def bus_blaster(idx, port, seconds, go, results):
 def raw_counter(port, stop, results):
     """A rawmode receiver that only counts frames, until told to stop."""
     s = _raw_open(port, rawmode=True)
-    results.put(("counter-peer", "%s:%d" % s.getsockname()))
+    results.put(("counter-peer", "{}:{}".format(*s.getsockname())))
     s.settimeout(0.2)
     got = 0
     while not stop.is_set():
         try:
             data = s.recv(1 << 16)
-        except socket.timeout:
+        except TimeoutError:
             continue
         if not data:
             break
@@ -378,7 +378,8 @@ def main() -> None:
               f"{med(r[0] for r in batched):.0f} ticks/s; python-can virtual (threads) "
               f"{med(r[0] for r in virt):.0f} ticks/s; target >= 300")
         print(f"    CPU per tick (incl. start-up): hub clients {med(r[3] for r in single) / ticks * 1000:.2f} ms + "
-              f"hub {med(r[4] for r in single) / ticks * 1000:.2f} ms; virtual {med(r[3] for r in virt) / vticks * 1000:.2f} ms")
+              f"hub {med(r[4] for r in single) / ticks * 1000:.2f} ms; "
+              f"virtual {med(r[3] for r in virt) / vticks * 1000:.2f} ms")
 
         # (c) 10 Hz paced
         for label, kw in ((f"{P} x 7 frames, send", dict(nproc=P)),

@@ -5,16 +5,17 @@
 
 Every cell is one scenario run with the seeds 1 .. ``--seeds`` (the NGSIM channel's loss is seeded,
 and so are the bench keys and the attacker's forged MACs; the attacks themselves are
-deterministic). The attacks and the undefended or SecOC-defended runs are the shipped
+deterministic). The attacks and their undefended and defended runs are the shipped
 ``scenarios/attack-*.yaml``; the other cells are those files (or scenarios/ngsim.yaml) with the
 ``security:`` of their defence, or with another attack (the V2V spoof of docs/faults.md, and
 the bus-off attack on the CAN medium of attack-dos.yaml). Columns:
 
-* **collisions**: runs in which some follower's gap reached 0, of all runs;
+* **collisions**: runs in which some follower's gap reached 0, of all runs (in brackets the
+  followers that hit their predecessor in any run);
 * **min gap**: the smallest bumper-to-bumper gap of any follower over all runs (negative: the
   model has no contact, the vehicle drives on through its predecessor);
-* **max |e| victim**: the largest |spacing error| (eq. 5) of the victim over all runs (every
-  follower where there is no single victim);
+* **max |e| victim**: the largest |spacing error| (eq. 5) of the victim over all runs (of every
+  follower where the attack has no victim; of each, in the victims' order, where it has two);
 * **frames rejected**: per run, on the mean: every frame a receiver refused, the plant's
   commands (E2E CRC, stale counter, MAC) and the ECUs' V2V frames (``v2v_rejected``: E2E, counter,
   MAC), with the MAC rejections in brackets;
@@ -89,7 +90,7 @@ CELLS = [
     Cell("replay ECU_AccelCmd_3 (16 steps back, 20 s)", "SecOC", "attack-replay-secoc.yaml", (3,)),
     Cell("falsify V2V_BSM_2 (Accel +6 m/s^2, 10 s)", "none", "attack-falsify.yaml", (3, 4)),
     Cell("falsify V2V_BSM_2 (Accel +6 m/s^2, 10 s)", "SecOC", "attack-falsify.yaml", (3, 4), SECOC),
-    Cell("falsify V2V_BSM_2 (Accel +6 m/s^2, 10 s)", "detection", "attack-falsify.yaml", (3, 4), DETECT,
+    Cell("falsify V2V_BSM_2 (Accel +6 m/s^2, 10 s)", "detection", "attack-falsify-detect.yaml", (3, 4),
          detection=True),
     Cell("falsify V2V_BSM_2 (Accel +6 m/s^2, 10 s)", "SecOC + detection", "attack-falsify.yaml", (3, 4), BOTH,
          detection=True),
@@ -114,8 +115,9 @@ def measure(cell: Cell, seed: int) -> dict[str, Any]:
     distrust = [ev["step"] for ev in r.events if ev["event"] == "v2v_distrust"]
     k0 = min(starts) if starts else None
     delay = next((k - k0 for k in distrust if k >= k0), None) if k0 is not None else None
-    return {"collided": bool((gap <= 0).any()), "min_gap": float(gap.min()),
-            "e_victim": float(np.abs(e[:, victims]).max()), "rejected": commands + v2v, "mac": mac,
+    hit = [i + 1 for i in range(gap.shape[1]) if (gap[:, i] <= 0).any()]
+    return {"collided": bool(hit), "hit": hit, "min_gap": float(gap.min()),
+            "e_victim": np.abs(e[:, victims]).max(axis=0).tolist(), "rejected": commands + v2v, "mac": mac,
             "delay": delay, "distrust": len(distrust), "attacked": bool(starts), "wall": wall}
 
 
@@ -135,6 +137,10 @@ def row(cell: Cell, runs: list[dict[str, Any]]) -> str:
     if not runs:
         return head + "| needs `security.misbehaviour` (not in this tree) | | | | | |"
     collided = sum(r["collided"] for r in runs)
+    hit = sorted({i for r in runs for i in r["hit"]})
+    per = [max(es) for es in zip(*(r["e_victim"] for r in runs), strict=True)]  # per victim, over the runs
+    e_victim = f"{max(per):.2f}" if cell.victims is None else " / ".join(f"{x:.2f}" for x in per)
+    who = f" ({', '.join(map(str, hit))})" if hit else ""
     mac = _mean([r["mac"] for r in runs])
     rejected = f"{_mean([r['rejected'] for r in runs]):.1f}" + (f" (MAC {mac:.1f})" if mac else "")
     if cell.detection and runs[0]["attacked"]:
@@ -147,8 +153,8 @@ def row(cell: Cell, runs: list[dict[str, Any]]) -> str:
         false = f"{alarms} ({sum(r['distrust'] > 0 for r in runs)}/{n} runs)"
     else:
         false = "-"
-    return (head + f"| {collided}/{n} | {min(r['min_gap'] for r in runs):.2f} "
-            f"| {max(r['e_victim'] for r in runs):.2f} | {rejected} | {delay} | {false} |")
+    return (head + f"| {collided}/{n}{who} | {min(r['min_gap'] for r in runs):.2f} "
+            f"| {e_victim} | {rejected} | {delay} | {false} |")
 
 
 def main() -> None:
@@ -180,6 +186,14 @@ def main() -> None:
         "| detection delay (steps) | false alarms |",
         "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
         *(row(cell, results[i]) for i, cell in enumerate(CELLS)),
+        "",
+        "Collisions: runs in which a follower's gap reached 0 (in brackets the followers that did, in any"
+        " run). Min gap: every follower, every run (negative: the model has no contact, a vehicle drives"
+        " on through its predecessor). Max |e|: the victim's largest |spacing error| over the runs (one"
+        " figure per victim). Frames rejected: per run, the commands the plant refused (E2E CRC, stale"
+        " counter, MAC) and the V2V frames the ECUs refused (v2v_rejected), MAC rejections in brackets."
+        " Detection delay: steps from the attack's first step to the first v2v_distrust. False alarms:"
+        " v2v_distrust events in the runs without an attack.",
     ]
     text = "\n".join(lines) + "\n"
     print(text)

@@ -51,7 +51,8 @@ def main() -> None:
             job.append(time.perf_counter() - t0)
             loop.append(r.wall_time_s)
     sim = len(r.t) * sc.dt
-    print(f"{args.engine}, scenario {sc.name}: {sc.platoon.followers} followers, {len(r.t)} steps, {sim:.0f} s simulated, "
+    print(f"{args.engine}, scenario {sc.name}: {sc.platoon.followers} followers, {len(r.t)} steps, "
+          f"{sim:.0f} s simulated, "
           f"loss model {sc.channel.loss.model}, {args.runs} runs")
     for label, xs in (("simulation loop", loop), ("whole job (incl. outputs)", job)):
         med = statistics.median(xs)

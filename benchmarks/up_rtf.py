@@ -20,6 +20,7 @@ Medians over the runs are printed; this machine is noisy.
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import tempfile
 import time
@@ -43,8 +44,6 @@ def up_once(sc, codec, folder):
 
 
 def read_summary(folder):
-    import json
-
     return json.loads((folder / "summary.json").read_text())
 
 

@@ -1,4 +1,18 @@
-# TBD
+# The paper's experiment (scenarios/ngsim.yaml) on the CAN medium (bus.medium: can: ISO 11898-1
+# arbitration by identifier, frame times; docs/can-timing.md) under a denial-of-service flood
+# (docs/security.md; docs/faults.md, "Attacks"). From 60 s for 5 s an attacker node keeps a frame
+# of ID 0x000, the highest priority, always pending: it wins every arbitration and no vehicle
+# frame is carried. Every command misses each step (450 deadline_miss); the plant holds each
+# vehicle's last command 0.3 s, then brakes it at 2 m/s^2 (fallback_decel at 60.3 s). The
+# followers are (nearly) stopped at 65 s, vehicle 1 25.6 m behind the leader, which drives on.
+# When the flood ends, the frames queued meanwhile go out by priority, stale (387 stale_commands),
+# and the followers catch up.
+# Expected: vehicle 1 hits the leader at 74.5 s: it closes the gap at the 3 m/s^2 actuator limit,
+# and its ECU's bumpless-transfer ramp (on since its limited command was not applied as sent) lets
+# its braking grow by only 2.5 m/s^3 (failsafe.ecu.max_jerk); 19 of 20 seeds collide
+# (benchmarks/results/security_table.md).
+# No defence in this issue; the flood needs bus.medium: can (the ideal medium, the default, has no
+# bandwidth to exhaust).
 name: attack-dos
 seed: 1
 dt: 0.1

@@ -1,4 +1,13 @@
-# TBD
+# The paper's experiment (scenarios/ngsim.yaml) under message falsification by an insider, no
+# defence (docs/security.md; docs/faults.md, "Attacks"). From 60 s for 10 s ECU 2 (compromised)
+# reports in its V2V_BSM_2 an acceleration 6 m/s^2 above the one it commands; vehicle 2 itself
+# drives as before. Vehicle 3 (hop 1) and vehicle 4 (hop 2) feed the false acceleration forward
+# from 60.1 s and close in on their predecessors.
+# Expected: vehicle 3 hits vehicle 2 at 66.8 s and vehicle 4 hits vehicle 3 at 68.6 s; all 20
+# seeds collide (benchmarks/results/security_table.md). Authentication cannot stop it: with
+# security.enabled ECU 2 signs its lie with its own key and the run is the same, no frame
+# rejected.
+# The same attack with misbehaviour detection: attack-falsify-detect.yaml.
 name: attack-falsify
 seed: 1
 dt: 0.1

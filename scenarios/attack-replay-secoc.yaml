@@ -1,4 +1,11 @@
-# TBD
+# attack-replay.yaml with authentication (security.enabled: the SecOC profile cmac40-fv16;
+# docs/security.md). The replayed pair, ECU_AccelCmd_3 and its SEC_AccelCmd_3, is genuine: ECU 3
+# signed it 16 steps earlier, and its MAC is right for its own freshness value. But the freshness
+# value is the step, and in lockstep the plant accepts exactly the current one, newer than the
+# last it accepted: the replay is rejected at the end of the step (a mac_reject each step, 200)
+# and ECU 3's real command, which follows it, is applied.
+# Expected: the trajectory of scenarios/ngsim.yaml byte for byte, no collision in any of 20 seeds
+# (benchmarks/results/security_table.md).
 name: attack-replay-secoc
 seed: 1
 dt: 0.1
@@ -29,4 +36,4 @@ dbc: ../dbc/platoon.dbc
 faults:
   - {kind: replay, message: ECU_AccelCmd_3, steps_back: 16, start: 60.0, duration: 20.0}
 security:
-  enabled: true   # SecOC profile cmac40-fv16 on ECU_AccelCmd and V2V_BSM; keys from the seed
+  enabled: true   # SecOC profile cmac40-fv16 on ECU_AccelCmd and V2V_BSM, bench keys from the seed

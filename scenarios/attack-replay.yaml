@@ -1,4 +1,14 @@
-# TBD
+# The paper's experiment (scenarios/ngsim.yaml) under a replay attack, no defence
+# (docs/security.md; docs/faults.md, "Attacks"). From 60 s for 20 s an attacker node records every
+# ECU_AccelCmd_3 and, right after each SIM_Sync, sends again the one of 16 steps (1.6 s) before,
+# byte for byte: its E2E CRC is right and its 4-bit counter, (k - 16) mod 16, is step k's. The
+# plant applies it (ECU 3's real command is its command_conflict, 200): vehicle 3 drives on
+# commands 1.6 s old, a delay in its loop under which its spacing error swings wider and wider
+# (-0.8 m, +8.7 m, ...).
+# Expected: vehicle 3 drives into vehicle 2 at 78.5 s; all 20 seeds collide
+# (benchmarks/results/security_table.md).
+# (A replay of fewer than 16 steps carries a stale counter and E2E refuses it.)
+# The same attack with authentication: attack-replay-secoc.yaml.
 name: attack-replay
 seed: 1
 dt: 0.1

@@ -1,4 +1,11 @@
-# TBD
+# attack-spoof.yaml with authentication (security.enabled: the SecOC profile cmac40-fv16 on the
+# commands and the V2V frames; docs/security.md). The attacker has no key: each forged
+# ECU_AccelCmd_3 is followed by a forged SEC_AccelCmd_3 with a random MAC, which fails; ECU 3's
+# real command and its SEC_AccelCmd_3 come after them and verify. The plant applies the first
+# authenticated command of a step and rejects the forgery at the end of the step (a mac_reject
+# each step, 100; summary.json security.mac_rejected_commands).
+# Expected: the trajectory of scenarios/ngsim.yaml byte for byte, no collision in any of 20 seeds
+# (benchmarks/results/security_table.md).
 name: attack-spoof-secoc
 seed: 1
 dt: 0.1
@@ -29,4 +36,4 @@ dbc: ../dbc/platoon.dbc
 faults:
   - {kind: spoof, message: ECU_AccelCmd_3, offset: {AccelCmd: 3.0}, start: 60.0, duration: 10.0}
 security:
-  enabled: true   # SecOC profile cmac40-fv16 on ECU_AccelCmd and V2V_BSM; keys from the seed
+  enabled: true   # SecOC profile cmac40-fv16 on ECU_AccelCmd and V2V_BSM, bench keys from the seed

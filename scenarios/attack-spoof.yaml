@@ -1,4 +1,14 @@
-# TBD
+# The paper's experiment (scenarios/ngsim.yaml) under a command-spoofing attack, no defence
+# (docs/security.md; docs/faults.md, "Attacks"). From 60 s for 10 s an attacker node on the bus
+# sends a forged ECU_AccelCmd_3 right after each SIM_Sync, before ECU 3 can answer: ECU 3's real
+# command of the step before + 3 m/s^2, with a valid E2E header (the CRC-8 and the 4-bit counter
+# are public). The plant applies the first valid command of a step: the forgery (2.91 m/s^2 in the
+# first step, then the 3 m/s^2 actuator limit); ECU 3's own command is its command_conflict (100
+# of them).
+# Expected: vehicle 3 drives into vehicle 2 at 62.4 s (the model has no contact: it drives on
+# through it) and vehicle 4 into vehicle 3 at 77.8 s; all 20 seeds collide
+# (benchmarks/results/security_table.md).
+# The same attack with authentication: attack-spoof-secoc.yaml.
 name: attack-spoof
 seed: 1
 dt: 0.1

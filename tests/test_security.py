@@ -22,6 +22,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+import yaml
 from test_up import _scenario, _up
 
 from bus import secoc
@@ -216,3 +217,45 @@ def test_up_lockstep_with_authentication_rejects_the_hubs_forgeries_as_the_twin(
     assert events == [e for e in twin.events if e["event"] == "mac_reject"]
     assert [(e["step"], e["vehicle"]) for e in events] == [(k, 3) for k in range(50, 80)] + [
         (k, 4) for k in range(140, 160)]
+
+
+# ---- the ready scenarios -------------------------------------------------------------------
+
+
+ATTACK_FILES = {  # file -> (the attack kinds it lists, its security:, its bus medium)
+    "attack-spoof": (["spoof"], None, None), "attack-spoof-secoc": (["spoof"], {"enabled": True}, None),
+    "attack-replay": (["replay"], None, None), "attack-replay-secoc": (["replay"], {"enabled": True}, None),
+    "attack-falsify": (["falsify"], None, None),
+    "attack-falsify-detect": (["falsify"], {"misbehaviour": {"enabled": True}}, None),
+    "attack-dos": (["dos_flood"], None, "can"),
+}
+
+
+def test_the_attack_scenarios_are_the_ngsim_run_with_their_attack_and_defence():
+    base = yaml.safe_load(NGSIM.read_text())
+    for name, (kinds, security, medium) in ATTACK_FILES.items():
+        data = yaml.safe_load((ROOT / "scenarios" / f"{name}.yaml").read_text())
+        assert data.pop("name") == name and [f["kind"] for f in data.pop("faults")] == kinds, name
+        assert data.pop("security", None) == security, name
+        assert data.pop("bus") == {**base["bus"], **({"medium": medium} if medium else {})}, name
+        assert data == {k: v for k, v in base.items() if k not in ("name", "bus")}, name
+    # each with-and-without pair lists the same attack
+    for name in ("attack-spoof", "attack-replay", "attack-falsify"):
+        pair = [yaml.safe_load((ROOT / "scenarios" / f"{n}.yaml").read_text())["faults"]
+                for n in (name, name + ("-detect" if "falsify" in name else "-secoc"))]
+        assert pair[0] == pair[1], name
+
+
+@pytest.fixture(scope="module")
+def ngsim_run() -> RunResult:
+    return run_twin(testing.scenario(NGSIM))
+
+
+@pytest.mark.parametrize("name", ["attack-spoof-secoc", "attack-replay-secoc"])
+def test_the_defended_command_attacks_leave_the_ngsim_run_as_it_is(ngsim_run, name):
+    """Every forged or replayed command is rejected and the real one applied: the 240 s run is
+    the NGSIM run byte for byte (its own seed, so the same channel)."""
+    r = run_twin(testing.scenario(ROOT / "scenarios" / f"{name}.yaml"))
+    assert trajectory_csv(r) == trajectory_csv(ngsim_run)
+    k0, k1 = next((e["k0"], e["k1"]) for e in r.events if e["event"] == "fault_start")
+    assert _mac_rejects(r) == [(k, 3, 1) for k in range(k0, k1)]
