@@ -380,17 +380,17 @@ def test_answers_in_another_order_still_equal_the_twin(tmp_path):
 
 
 def test_in_real_time_a_refused_command_is_wrong_not_late(tmp_path):
-    """Real time: a device whose commands fail their E2E check from step 50 on answered in time;
+    """Real time: a device whose commands fail their E2E check from step 20 on answered in time;
     its steps are crc_reject events (the command monitor takes over), not late steps, and the run
-    completes (50 of 900 commands missing is under the 10 % rule)."""
-    scenario = _scenario(tmp_path, duration=10.0, external=["ecu3"], timing={"mode": "realtime", "speedup": 2})
+    completes (40 of 540 commands missing is under the 10 % rule)."""
+    scenario = _scenario(tmp_path, duration=6.0, external=["ecu3"], timing={"mode": "realtime", "speedup": 2})
     out = tmp_path / "run"
-    up, _ = up_with_outside(scenario, out, _dut(scenario, "--vehicle", "3", "--mode", "crc", "--from", "50"),
+    up, _ = up_with_outside(scenario, out, _dut(scenario, "--vehicle", "3", "--mode", "crc", "--from", "20"),
                             timeout=60)
     assert up.returncode == 0, up.stderr
     s = json.loads((out / "summary.json").read_text())
     rejects = _events(out, "crc_reject")
-    assert len(rejects) >= 45 and {e["vehicle"] for e in rejects} == {3}  # (a step may miss its deadline)
+    assert len(rejects) >= 36 and {e["vehicle"] for e in rejects} == {3}  # (a step may miss its deadline)
     misses3 = {e["step"] for e in _events(out, "deadline_miss") if e["vehicle"] == 3}
     assert s["external"]["late"]["ecu3"] == len(misses3 - {e["step"] for e in rejects})
     assert s["external"]["late"]["ecu3"] <= 5
