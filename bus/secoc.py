@@ -98,6 +98,14 @@ def parse_key(text: Any, where: str) -> bytes:
     return bytes.fromhex(text)
 
 
+#: a run of hex digits this long in a name may be (part of) a key: never shown
+_HEX_RUN = re.compile(r"[0-9A-Fa-f]{6}")
+
+
+def _showable(name: str) -> bool:
+    return len(name) <= 16 and name.isprintable() and _HEX_RUN.search(name) is None
+
+
 def parse_keys(data: Any, followers: int | None = None, where: str = "") -> dict[str, bytes]:
     """A mapping sender -> 32 hex digits (a key file's document, or the scenario's ``keys``);
     ``followers``: the senders that exist (None: any ``plant`` / ``ecu1`` .. ``ecu999``).
@@ -109,7 +117,9 @@ def parse_keys(data: Any, followers: int | None = None, where: str = "") -> dict
     for name, value in data.items():
         m = SENDER_RE.fullmatch(name) if isinstance(name, str) else None
         if m is None or followers is not None and m.group(1) is not None and int(m.group(1)) > followers:
-            shown = name if isinstance(name, str) and len(name) <= 40 and name.isprintable() else "?"
+            # (a name is shown only if it cannot be key material: an inverted mapping key -> sender
+            # would otherwise echo the key; the longest sender name has 6 characters)
+            shown = name if isinstance(name, str) and _showable(name) else "?"
             known = "plant, ecu1 .. ecuN" if followers is None else f"plant, ecu1 .. ecu{followers}"
             raise ValueError(f"{pre}unknown sender {shown!r} (senders: {known})")
         out[name] = parse_key(value, f"{where}: {name}" if where else name)

@@ -18,7 +18,10 @@ Both residuals are exact up to the DBC's quantisation in a fault-free run: 0.01 
 and ranges, 0.01 m/s for range rate, whose difference over one step is up to 0.2 m/s^2 but
 telescopes over consecutive steps, so the mean of r_a over a window of W steps is within
 about 0.02 / (W T) m/s^2.  A predecessor is **distrusted** when |r_x| exceeds ``position_tol_m``
-or the window's mean |r_a| exceeds ``accel_tol_mps2``; it is trusted again after
+or the window's mean r_a exceeds ``accel_tol_mps2`` in magnitude, or the window's mean |r_a|
+exceeds twice it (a lie that alternates in sign, +a, -a, ..., keeps the signed mean near 0
+while every BSM is off by a; an honest step's |r_a| is quantisation only, at most about
+0.1 m/s^2, so the second test adds no false alarm); it is trusted again after
 ``recover_steps`` consecutive consistent steps.  Only hop 1 can be checked (the radar sees
 i-1, not i-2).  Pure and deterministic: no I/O, no clock.
 """
@@ -27,6 +30,9 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+
+#: the window's mean |r_a| may reach this many times ``accel_tol_mps2`` (module docstring)
+ABS_FACTOR = 2.0
 
 
 @dataclass(frozen=True)
@@ -60,6 +66,7 @@ class MisbehaviourDetector:
         self.p = params
         self._last: tuple[int, float, float, float] | None = None  # (k, range, range rate, x_i) of the last step
         self._ra: deque[float] = deque(maxlen=params.window)
+        self._abs: deque[float] = deque(maxlen=params.window)  # |r_a| of the same steps
         self.trusted = True
         self._good = 0  # consecutive consistent steps while distrusted
 
@@ -67,6 +74,7 @@ class MisbehaviourDetector:
         """Forget the history (the ECU lost its sensors or restarted); trust is kept."""
         self._last = None
         self._ra.clear()
+        self._abs.clear()
 
     def observe(self, k: int, radar: tuple[float, float] | None, x: float | None, a_prev: float | None,
                 bsm: tuple[float, float] | None) -> Verdict:
@@ -79,11 +87,14 @@ class MisbehaviourDetector:
             _, rng0, rate0, x0 = last
             r_x = bsm[0] - x0 - p.vehicle_length - rng0
             if radar is not None and a_prev is not None:
-                self._ra.append(bsm[1] - a_prev - (radar[1] - rate0) / p.T)
+                r_a = bsm[1] - a_prev - (radar[1] - rate0) / p.T
+                self._ra.append(r_a)
+                self._abs.append(abs(r_a))
         # (nothing to compare this step: the window keeps what it had)
         self._last = (k, radar[0], radar[1], x) if radar is not None and x is not None else None
         mean = sum(self._ra) / len(self._ra) if len(self._ra) == p.window else None
-        bad = (r_x is not None and abs(r_x) > p.position_tol_m) or (mean is not None and abs(mean) > p.accel_tol_mps2)
+        bad = (r_x is not None and abs(r_x) > p.position_tol_m) or (mean is not None and (
+            abs(mean) > p.accel_tol_mps2 or sum(self._abs) / p.window > ABS_FACTOR * p.accel_tol_mps2))
         changed = False
         if self.trusted and bad:
             self.trusted, self._good, changed = False, 0, True
