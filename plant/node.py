@@ -54,6 +54,8 @@ from plant.fallback import OK, CommandMonitor, MonitorParams
 from plant.record import Recording, StepRecord
 
 log = logging.getLogger(__name__)
+#: events of a step, one per ECU frame, in the order the frames came (PlantStepper._canonical_order)
+ARRIVAL_EVENTS = ("crc_reject", "command_conflict", "v2v_rejected")
 
 NAN = float("nan")
 
@@ -172,6 +174,7 @@ class PlantStepper:
         self._lo = -inf if params.accel_min is None else params.accel_min
         self._hi = inf if params.accel_max is None else params.accel_max
         self.events = self.record.events
+        self._step_events = 0  # the first event of the open step that came with its frames
         self.monitor_frames: list[can.Message] = []
         self._reset_step()
 
@@ -226,6 +229,7 @@ class PlantStepper:
         if plan:
             frames += [enc("SIM_Fault", values) for values in plan.announcements(k)]
             self.events.extend(plan.edge_events(k))
+        self._step_events = len(self.events)  # what comes from here on is in arrival order
         radars, u0 = self.readings()
         out = []
         for i, (gap, rate, valid) in enumerate(radars, start=1):
@@ -394,6 +398,19 @@ class PlantStepper:
             parts.append("CHAN_Done")
         return ", ".join(parts)
 
+    def _canonical_order(self) -> None:
+        """The step's per-frame events (one per ECU's frame: crc_reject, command_conflict,
+        v2v_rejected) in vehicle order within each kind, whatever order the ECUs' frames came in
+        (in ``up`` over the ideal medium that is the processes' order): ``up`` writes the twin's
+        events.jsonl."""
+        events = self.events
+        tail = range(self._step_events, len(events))
+        for kind in ARRIVAL_EVENTS:
+            at = [n for n in tail if events[n]["event"] == kind]
+            if len(at) > 1:
+                for n, e in zip(at, sorted((events[n] for n in at), key=lambda e: e["vehicle"]), strict=True):
+                    events[n] = e
+
     def finish(self) -> None:
         """Record step k and integrate to k+1 with the received commands.
 
@@ -403,6 +420,7 @@ class PlantStepper:
         status that missed the deadline keeps the mode of the last one.
         """
         k, c, plan, T, rec = self.core.k, self.core, self.plan, self.T, self.record
+        self._canonical_order()
         rec.X[k] = c.x
         rec.V[k] = c.v
         if self.verifiers:  # commands no authenticator verified by the end of their step: rejected

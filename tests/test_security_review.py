@@ -14,10 +14,11 @@ from bus import secoc
 from bus.attack import AttackConfig, Attacker, AttackSpec
 from bus.codec import Codec
 from ecu.misbehaviour import DetectorParams, MisbehaviourDetector
-from ecusim import testing
+from ecusim import params, testing
 from ecusim.engine import FrameEngine
 from ecusim.metrics import trajectory_csv
 from ecusim.scenario import ScenarioError, parse_scenario
+from plant.node import PlantStepper
 
 ROOT = Path(__file__).resolve().parents[1]
 NGSIM = ROOT / "scenarios" / "ngsim.yaml"
@@ -101,10 +102,7 @@ def test_with_authentication_an_outsider_changes_no_trajectory(fault):
         engine = FrameEngine(sc, codec)
         engine.step_to(engine.steps)
         runs.append(engine.result())
-    if fault["message"].startswith("ECU_"):
-        assert trajectory_csv(runs[1]) == trajectory_csv(runs[0])
-    else:  # a rejected V2V frame is a lost link: only check no forged value was fed forward
-        assert runs[1].counters["mac_rejected_v2v"] or fault["kind"] == "replay"
+    assert trajectory_csv(runs[1]) == trajectory_csv(runs[0])
 
 
 # ---- misbehaviour detection: a lie whose window mean is zero ------------------------------------
@@ -141,3 +139,29 @@ def test_an_alternating_acceleration_lie_is_distrusted():
         trusted.append(det.observe(k, radar, _q(x2[k], 0.01), _q(a2[k - 1], 0.001) if k else 0.0, bsm).trusted)
     assert all(trusted[:100])
     assert not all(trusted[100:])
+
+
+# ---- up writes the twin's events: per-ECU events in vehicle order ------------------------------
+
+def test_per_ecu_events_of_a_step_are_in_vehicle_order_whatever_the_arrival_order():
+    """In ``up`` over the ideal medium the ECUs' frames come in the processes' order, and the
+    plant wrote v2v_rejected / crc_reject events in that order: events.jsonl of faults-bus.yaml
+    differed from the twin's (the same events, vehicles 6 and 7 swapped at steps 201..)."""
+    sc = testing.scenario(NGSIM, duration=2.0, platoon={"followers": 4})
+    codec = Codec.load(sc.dbc)
+    orders = []
+    for order in ((1, 2, 3, 4), (4, 3, 2, 1)):
+        stepper = PlantStepper(codec, params.plant_params(sc))
+        stepper.begin()
+        for i in order:  # a status with rejected V2V frames, and a command failing its E2E check
+            status = codec.encode(f"ECU_Status_{i}", {"Mode": 0, "Alpha": 1, "Beta": 1, "SpacingError": 0.0,
+                                                       "RejectedFrames": 1, "Step": 0, "RadarHold": 0, "EgoHold": 0,
+                                                       "Transfer": 0, "Distrust": 0}, counter=0)
+            cmd = codec.encode(f"ECU_AccelCmd_{i}", {"AccelCmd": 0.0}, counter=0)
+            cmd.data[0] ^= 0xFF
+            stepper.handle(cmd)
+            stepper.handle(status)
+        stepper.finish()
+        kinds = ("v2v_rejected", "crc_reject")
+        orders.append([(e["event"], e["vehicle"]) for e in stepper.events if e["event"] in kinds])
+    assert orders[0] == orders[1] and len(orders[0]) == 8
