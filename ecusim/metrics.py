@@ -92,6 +92,14 @@ def summary(r: RunResult) -> dict:
             "mac_rejected_commands": r.counters.get("mac_rejected_commands", 0),
             "mac_rejected_v2v": dict(r.counters.get("mac_rejected_v2v", {})),
         }
+    if sec.misbehaviour.enabled:  # the detector's verdicts (events v2v_distrust / v2v_trust), per ECU
+        verdicts = [ev for ev in r.events if ev["event"] == "v2v_distrust"]
+        onset: dict[int, int] = {}
+        for ev in verdicts:
+            onset.setdefault(ev["vehicle"], ev["step"])
+        times = Counter(ev["vehicle"] for ev in verdicts)
+        out["misbehaviour"] = {"distrusted": {f"ecu{i}": n for i, n in sorted(times.items())},
+                               "first_distrust_step": {f"ecu{i}": k for i, k in sorted(onset.items())}}
     return out
 
 

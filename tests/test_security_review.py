@@ -16,8 +16,9 @@ from bus.codec import Codec
 from ecu.misbehaviour import DetectorParams, MisbehaviourDetector
 from ecusim import params, testing
 from ecusim.engine import FrameEngine
-from ecusim.metrics import trajectory_csv
+from ecusim.metrics import summary, trajectory_csv
 from ecusim.scenario import ScenarioError, parse_scenario
+from ecusim.twin import run_twin
 from plant.node import PlantStepper
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -165,3 +166,16 @@ def test_per_ecu_events_of_a_step_are_in_vehicle_order_whatever_the_arrival_orde
         kinds = ("v2v_rejected", "crc_reject")
         orders.append([(e["event"], e["vehicle"]) for e in stepper.events if e["event"] in kinds])
     assert orders[0] == orders[1] and len(orders[0]) == 8
+
+
+# ---- summary.json carries the misbehaviour defence's counters ------------------------------------
+
+def test_summary_counts_the_detectors_verdicts():
+    """Issue 14: summary.json carries the attack and defence counters; the detector's were only events."""
+    fault = {"kind": "falsify", "message": "V2V_BSM_2", "offset": {"Accel": 2.0}, "at_step": 20, "steps": 30}
+    sc = testing.scenario(NGSIM, duration=8.0, platoon={"followers": 4}, faults=[fault],
+                          security={"misbehaviour": {"enabled": True}})
+    out = summary(run_twin(sc, Codec.load(sc.dbc)))
+    # the third false BSM (of step 22, received at 23) takes the window mean over 0.5 m/s^2
+    assert out["misbehaviour"] == {"distrusted": {"ecu3": 1}, "first_distrust_step": {"ecu3": 23}}
+    assert "misbehaviour" not in summary(run_twin(testing.scenario(NGSIM, duration=2.0), Codec.load(sc.dbc)))
