@@ -468,6 +468,8 @@ def load_keys(path: str | Path) -> dict[str, bytes]:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
         raise ToolError(f"--keys: {path}: not valid YAML or JSON{where}") from None
+    except (ValueError, TypeError, OverflowError, RecursionError, MemoryError) as exc:  # (e.g. nesting too deep)
+        raise ToolError(f"--keys: {path}: not valid YAML or JSON ({type(exc).__name__})") from None
     try:
         return secoc.parse_keys(data, None, f"--keys {path}")
     except ValueError as exc:

@@ -13,6 +13,7 @@ import pytest
 from bus import secoc
 from bus.attack import AttackConfig, Attacker, AttackSpec
 from bus.codec import Codec
+from bus.sniffer import ToolError, load_keys
 from ecu.misbehaviour import DetectorParams, MisbehaviourDetector
 from ecusim import params, testing
 from ecusim.engine import FrameEngine
@@ -179,3 +180,13 @@ def test_summary_counts_the_detectors_verdicts():
     # the third false BSM (of step 22, received at 23) takes the window mean over 0.5 m/s^2
     assert out["misbehaviour"] == {"distrusted": {"ecu3": 1}, "first_distrust_step": {"ecu3": 23}}
     assert "misbehaviour" not in summary(run_twin(testing.scenario(NGSIM, duration=2.0), Codec.load(sc.dbc)))
+
+
+def test_a_key_file_nested_too_deep_is_one_line_for_the_sniffer(tmp_path):
+    """``ecu-sim dump --decode --keys`` ended with a RecursionError traceback (the scenario's key
+    file reader catches it)."""
+    path = tmp_path / "deep.yaml"
+    path.write_text("[" * 20000 + "]" * 20000)
+    with pytest.raises(ToolError, match="not valid YAML or JSON") as e:
+        load_keys(path)
+    assert "\n" not in str(e.value)
