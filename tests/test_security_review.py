@@ -8,6 +8,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+from test_misbehaviour import pair
 import pytest
 
 from bus import secoc
@@ -121,15 +122,8 @@ def test_an_alternating_acceleration_lie_is_distrusted():
     tolerance) keeps the window's *signed* mean residual near 0: the detector never flags it, although
     the follower feeds a +-3 m/s^2 square wave forward. The module docstring says the test is on the
     mean |r_a|."""
-    rng = np.random.default_rng(0)
     steps = 300
-    a1, a2 = rng.uniform(-1.0, 1.0, steps), rng.uniform(-1.0, 1.0, steps)
-    x1, v1, x2, v2 = [30.0], [20.0], [5.0], [20.0]
-    for k in range(steps - 1):
-        x1.append(x1[-1] + T * v1[-1] + 0.5 * T * T * a1[k])
-        v1.append(v1[-1] + T * a1[k])
-        x2.append(x2[-1] + T * v2[-1] + 0.5 * T * T * a2[k])
-        v2.append(v2[-1] + T * a2[k])
+    x1, v1, a1, x2, v2, a2 = pair(steps)  # (a platoon pair integrated by hand, eqs. 1-2)
     det = MisbehaviourDetector(DetectorParams())
     trusted = []
     for k in range(steps):
