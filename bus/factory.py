@@ -354,6 +354,19 @@ class HubBus(SocketCanDaemonBus):
         filters are sent as ``< rawfilter ... >``); a stock socketcand server is never sent it."""
         if not channel or any(c.isspace() or c in "<>" for c in channel):
             raise ValueError(f"invalid socketcand channel name {channel!r}")
+        try:
+            self._setup(channel, host, port, tcp_tune, can_filters, timeout, hub_filters, **kwargs)
+        except BaseException:
+            # not constructed (a refused connection, or a SIGTERM while connecting): nothing to shut
+            # down, and python-can's __del__ must not warn that it was not
+            self._is_shutdown = True
+            sock = getattr(self, "_sock", None)
+            if sock is not None:
+                sock.close()
+            raise
+
+    def _setup(self, channel: str, host: str, port: int, tcp_tune: bool, can_filters: Any, timeout: float,
+               hub_filters: bool, **kwargs: Any) -> None:
         self._sock, leftover = connect_hub(host, int(port), channel, timeout)
         if not tcp_tune:
             self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 0)

@@ -85,6 +85,9 @@ def _child(name: str, target: Callable[..., int], conn: Connection) -> None:
         with stop_on_signals(signal.SIGTERM):
             status = target(report=report, **({"control": Control(conn)} if _takes_control(target) else {}))
     except Stop:
+        # ended by SIGTERM, maybe between opening its bus and the shutdown that guards it: the process
+        # exits now (the OS closes the socket), so python-can's "not properly shut down" is noise
+        logging.getLogger("can.bus").setLevel(logging.ERROR)
         status = 128 + signal.SIGTERM
     except Exception as exc:  # a node that crashes reports one line, then exits non-zero
         if isinstance(exc, BusError):  # the environment, not a bug
