@@ -142,9 +142,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         params.start(sc)  # validate the leader profile and duration before starting processes
     except (ScenarioError, DbcError) as exc:
         raise ScenarioError(f"{args.scenario}: {exc}") from None
+    if not 0 < args.step_timeout <= 3600:
+        raise CliError(f"--step-timeout must be in (0, 3600] s, got {args.step_timeout:g}")
     folder = _run_folder(sc, args.out)
     live = sys.stderr.isatty() and not args.quiet
     sup = Supervisor(sc, codec, folder, live=live, figures=not args.no_figures, timeout_s=args.timeout,
+                     step_timeout_s=args.step_timeout,
                      announce=lambda line: print(line, flush=True))
     status, reason = sup.run()
     print(f"run folder: {folder}")
@@ -258,6 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     run_options(p)
     p.add_argument("--port", type=int, help="hub port (default: the scenario's, else 29536; 0 = any free port)")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds (default 600)")
+    p.add_argument("--step-timeout", type=float, default=10.0, metavar="S",
+                   help="lockstep: a step still waiting for a built-in node's answer after S seconds ends the run "
+                        "(default 10)")
     p.add_argument("-q", "--quiet", action="store_true", help="no live progress display")
     p.add_argument("--external", action="append", metavar="NODE",
                    help="leave NODE (ecu<i> or channel) to a device under test that connects from outside "

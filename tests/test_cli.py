@@ -39,3 +39,11 @@ def test_missing_scenario_file():
     proc = _run("twin", "scenarios/nope.yaml")
     assert proc.returncode == 2
     assert proc.stderr.strip() == "ecu-sim: error: scenarios/nope.yaml: cannot read scenario (No such file or directory)"
+
+
+def test_a_step_timeout_out_of_range_is_one_line_before_anything_starts(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "ecusim.cli", "up", "scenarios/ngsim.yaml", "--step-timeout", "0",
+                           "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=30, cwd=ROOT)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "ecu-sim: error: --step-timeout must be in (0, 3600] s, got 0"
+    assert not (tmp_path / "run").exists()

@@ -54,7 +54,9 @@ def test_a_stopped_hub_is_named_not_a_step_timeout_of_the_nodes(tmp_path, no_orp
         stopped.append(hub)
 
     try:
-        proc, s = _up_and(tmp_path, _scenario(tmp_path, duration=240.0), stop_hub, "--timeout", "60")
+        # (a 2 s step timeout: the plant gives up on the stopped bus sooner than the default 10 s)
+        proc, s = _up_and(tmp_path, _scenario(tmp_path, duration=240.0), stop_hub, "--timeout", "60",
+                          "--step-timeout", "2")
     finally:
         for pid in stopped:  # (the supervisor's SIGKILL ends it anyway; never leave it stopped)
             try:
