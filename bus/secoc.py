@@ -27,7 +27,7 @@ import re
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 import can
 from cryptography.hazmat.primitives import hashes
@@ -220,6 +220,36 @@ class Verifier(Generic[T]):
 def sec_frame(frame_id: int, auth: Authenticator, payload: bytes, fv: int) -> can.Message:
     """The cryptographic PDU of ``payload`` as a frame."""
     return can.Message(arbitration_id=frame_id, data=auth.secure(payload, fv), is_extended_id=False)
+
+
+class FrameFaults(Protocol):
+    """What a sender asks the run's fault plan about a frame it signs."""
+
+    def __bool__(self) -> bool: ...
+
+    def send(self, message: str, k: int, frame: can.Message) -> can.Message | None:
+        """The frame handed to SecOC at step k: None (dropped) or the frame (maybe falsified)."""
+        ...
+
+    def wire(self, message: str, k: int, frame: can.Message) -> can.Message:
+        """The signed frame as it goes on the wire at step k: corrupted or unchanged."""
+        ...
+
+
+def secured(name: str, k: int, frame: can.Message, sign: tuple[int, Authenticator] | None,
+            plan: FrameFaults | None) -> list[can.Message]:
+    """The frames a sender puts on the bus for message ``name`` of step k: the frame and, with
+    ``sign`` = (SEC frame ID, authenticator), its cryptographic PDU. The fault plan drops (and
+    falsifies) before signing and corrupts after, on the wire."""
+    if not plan:
+        return [frame] if sign is None else [frame, sec_frame(sign[0], sign[1], bytes(frame.data), k)]
+    sent = plan.send(name, k, frame)
+    if sent is None:
+        return []
+    out = [plan.wire(name, k, sent)]
+    if sign is not None:
+        out.append(sec_frame(sign[0], sign[1], bytes(sent.data), k))
+    return out
 
 
 @dataclass(frozen=True)

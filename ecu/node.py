@@ -28,7 +28,7 @@ from bus.codec import Codec
 from bus.core import REFUSED_DUPLICATE, REFUSED_LENGTH, REFUSED_MAC, FrameCore
 from bus.errors import CodecError
 from bus.protocol import EGO_HOLD, END_OF_RUN, RADAR_HOLD, SECOC_PDU_LENGTH, STEP_LOW_MASK, TRANSFER
-from bus.secoc import Authenticator, Profile, Verifier, sec_frame
+from bus.secoc import Authenticator, Profile, Verifier, secured
 from bus.timing import Lockstep, Timing
 from ecu.controller import ControllerParams
 from ecu.logic import EcuLogic, FailSafeParams
@@ -46,16 +46,13 @@ class EcuFaults(Protocol):
 
     def __bool__(self) -> bool: ...
 
-    def tx(self, message: str, k: int, frame: can.Message) -> can.Message | None:
-        """The frame as it goes on the bus at step k: None (dropped), corrupted or unchanged."""
-        ...
-
     def send(self, message: str, k: int, frame: can.Message) -> can.Message | None:
-        """The frame the ECU signs at step k (authentication on): None (dropped) or unchanged."""
+        """The frame the ECU hands to its SecOC (or, without it, sends) at step k: None (dropped),
+        falsified or unchanged (bus.secoc.secured: then :meth:`wire`)."""
         ...
 
     def wire(self, message: str, k: int, frame: can.Message) -> can.Message:
-        """The signed frame as it goes on the bus at step k: corrupted or unchanged."""
+        """The (signed) frame as it goes on the bus at step k: corrupted or unchanged."""
         ...
 
 
@@ -285,25 +282,7 @@ class EcuCore(FrameCore):
         if k < self.answer_from:
             return []  # a step it slept through: the plant has moved on
         plan = self.plan
-        if self.sign_bsm is not None or self.sign_cmd is not None:
-            return [*self._secured(bsm, k, frames[0], self.sign_bsm), *self._secured(cmd, k, frames[1], self.sign_cmd),
-                    frames[2]]
-        if plan:
-            sent = (plan.tx(bsm, k, frames[0]), plan.tx(cmd, k, frames[1]))
-            frames = [x for x in sent if x is not None] + [frames[2]]
-        return frames
-
-    def _secured(self, name: str, k: int, frame: can.Message,
-                 sign: tuple[int, Authenticator] | None) -> list[can.Message]:
-        """The frame of step k and its cryptographic PDU (if ``sign``): the fault plan's drop acts
-        before signing, its corruption after (on the wire)."""
-        plan = self.plan
-        if not plan:
-            return [frame] if sign is None else [frame, sec_frame(sign[0], sign[1], bytes(frame.data), k)]
-        sent = plan.send(name, k, frame)
-        if sent is None:
-            return []
-        out = [plan.wire(name, k, sent)]
-        if sign is not None:
-            out.append(sec_frame(sign[0], sign[1], bytes(sent.data), k))
-        return out
+        if not plan and self.sign_bsm is None and self.sign_cmd is None:
+            return frames
+        return [*secured(bsm, k, frames[0], self.sign_bsm, plan), *secured(cmd, k, frames[1], self.sign_cmd, plan),
+                frames[2]]

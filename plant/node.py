@@ -47,7 +47,7 @@ from bus.protocol import (
     STEP_LOW_MASK,
     counter_of,
 )
-from bus.secoc import Authenticator, Profile, Verifier, sec_frame
+from bus.secoc import Authenticator, Profile, Verifier, secured
 from bus.timing import Lockstep, Timing
 from plant.core import PlantCore
 from plant.fallback import OK, CommandMonitor, MonitorParams
@@ -236,19 +236,12 @@ class PlantStepper:
             out.append((f"PLANT_Radar_{i}", enc(f"PLANT_Radar_{i}", {"Range": gap, "RangeRate": rate, "Valid": valid})))
             out.append((f"PLANT_Ego_{i}", enc(f"PLANT_Ego_{i}", {"Position": c.x[i], "Speed": c.v[i],
                                                                  "Accel": self.applied_before(i)})))
-        bsm = enc("V2V_BSM_0", {"Position": c.x[0], "Accel": u0}, counter=k)
-        sign = self.sign_bsm
-        if sign is None:
-            out.append(("V2V_BSM_0", bsm))
         if plan:
             frames += [f for f in (plan.tx(name, k, f) for name, f in out) if f is not None]
         else:
             frames += [f for _, f in out]
-        if sign is not None:  # the fault plan drops before signing and corrupts after
-            sent = plan.send("V2V_BSM_0", k, bsm) if plan else bsm
-            if sent is not None:
-                frames.append(plan.wire("V2V_BSM_0", k, sent) if plan else sent)
-                frames.append(sec_frame(sign[0], sign[1], bytes(sent.data), k))
+        bsm = enc("V2V_BSM_0", {"Position": c.x[0], "Accel": u0}, counter=k)
+        frames += secured("V2V_BSM_0", k, bsm, self.sign_bsm, plan)  # (and its SEC_BSM_0, if signed)
         frames.append(enc("SIM_Sync", {"Step": k}))
         return frames
 
