@@ -127,14 +127,11 @@ class FrameEngine:
 
     def _attack_changed(self) -> None:
         """The attacker for the plan's attacks (its state so far is kept: it has seen the bus)."""
-        specs = self.plan.attack_specs()
-        if not specs:
+        cfg = params.hub_attack(self.sc, self.codec, self.plan, simulated=True)
+        if cfg is None:
             return
-        mp = params.medium(self.sc, self.codec)
-        period = None if mp is None else params.phases(self.sc, mp).period
         old = self.attacker
-        self.attacker = Attacker(attack.AttackConfig(self.codec, specs, self.sc.seed, period=period,
-                                                     protected=params.protected(self.sc)))
+        self.attacker = Attacker(cfg)
         if old is not None:
             self.attacker.adopt(old)
 

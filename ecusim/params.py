@@ -200,14 +200,17 @@ def hub_medium(sc: Scenario, codec: Codec, plan: FaultPlan) -> MediumConfig | No
                         babble=tuple(babble), recover=tuple(recover), period=period)
 
 
-def hub_attack(sc: Scenario, codec: Codec, plan: FaultPlan) -> AttackConfig | None:
-    """What the hub's attacker node needs (bus.attack; None: the plan has no attack). Falsify
-    acts in its sender; the attacker only counts it. A fault injected while paused is not in it."""
+def hub_attack(sc: Scenario, codec: Codec, plan: FaultPlan, simulated: bool | None = None) -> AttackConfig | None:
+    """What the attacker node needs (bus.attack; None: the plan has no attack), the hub's or the
+    frame engine's. Falsify acts in its sender; the attacker only counts it. A fault injected while
+    paused is not in the hub's. ``simulated``: the CAN medium runs in simulated time (default: in
+    lockstep; the frame engine always), so the attacker counts in its steps' bit times."""
     specs = plan.attack_specs()
     if not specs:
         return None
     mp = medium(sc, codec)
-    period = phases(sc, mp).period if mp is not None and sc.timing.mode == "lockstep" else None
+    simulated = sc.timing.mode == "lockstep" if simulated is None else simulated
+    period = phases(sc, mp).period if mp is not None and simulated else None
     return AttackConfig(codec=codec, specs=specs, seed=sc.seed, channel=sc.bus.channel or DEFAULT_CHANNEL,
                         period=period, protected=protected(sc))
 
