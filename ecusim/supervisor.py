@@ -154,8 +154,9 @@ class Supervisor:
         self.status: int | None = None
         self.announce = announce or (lambda line: log.info("%s", line))
         self.opens: list[dict] = []  # the hub's reports of clients that opened a channel, not yet looked at
-        self.outside: list[str] = []  # the outside clients that connected (address, process)
-        self._outside_at: list[tuple[tuple[str, int], tuple[str, int]]] = []  # ... their (client, hub) addresses
+        #: the outside clients that connected: how they are named (address, process) and their
+        #: (client, hub) addresses
+        self.outside: list[tuple[str, tuple[str, int], tuple[str, int]]] = []
 
     # ---- processes -----------------------------------------------------------------------
 
@@ -309,8 +310,7 @@ class Supervisor:
                 peer, local = tuple(msg["peer"]), tuple(msg["local"])
                 outside, who = external.is_outside(peer, local, own)
                 if outside:
-                    self.outside.append(who)
-                    self._outside_at.append((peer, local))
+                    self.outside.append((who, peer, local))
                     self.announce(f"outside node connected: {who} ({len(self.outside)} of {want})")
                     self.events.append({"t_wall": self._wall(), "event": "external_connected", "client": who})
             if len(self.outside) >= want:
@@ -330,11 +330,10 @@ class Supervisor:
     def _forget_gone(self) -> None:
         """Drop the outside clients whose connection has closed since they opened the channel."""
         for i in reversed(range(len(self.outside))):
-            peer, local = self._outside_at[i]
+            who, peer, local = self.outside[i]
             if external.connected(peer, local):
                 continue
-            who = self.outside.pop(i)
-            del self._outside_at[i]
+            del self.outside[i]
             self.announce(f"outside node left: {who} ({len(self.outside)} of {len(self.sc.external.nodes)})")
             self.events.append({"t_wall": self._wall(), "event": "external_left", "client": who})
 
@@ -688,7 +687,7 @@ class Supervisor:
         if self.sc.external.nodes:  # the devices under test: the plant's count of late steps, and who connected
             ext = summary.setdefault("external", {"nodes": list(self.sc.external.nodes)})
             ext["device_under_test"] = True
-            ext["connected"] = list(self.outside)
+            ext["connected"] = [who for who, _, _ in self.outside]
         if hub is not None and "stats" in hub.last:
             st = hub.last["stats"]
             keys = ("malformed", "kicked", "clients_total", "refused", "timed_out", "evicted", "throttled")
